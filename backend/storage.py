@@ -681,6 +681,15 @@ class Storage:
 
     # ------------------------------------------------------------------ approvals
 
+    @staticmethod
+    def _target_row_in(db: sqlite3.Connection, registration_id: str, plane: str) -> tuple[sqlite3.Row, str]:
+        """A plane's target row and its registration's session id; KeyError when there is none."""
+        t = db.execute("SELECT * FROM targets WHERE registration_id=? AND plane=?", (registration_id, plane)).fetchone()
+        if t is None:
+            raise KeyError(f"registration {registration_id} has no target for plane {plane!r}")
+        session_id = db.execute("SELECT session_id FROM registrations WHERE id=?", (registration_id,)).fetchone()[0]
+        return t, session_id
+
     def _active_approval_in(self, db: sqlite3.Connection, session_id: str, plane: str) -> ApprovalRecord | None:
         """The session's active approval of ``plane`` (whichever registration it belongs to)."""
         r = db.execute(
@@ -711,11 +720,8 @@ class Storage:
         """
         now = time.time()
         with self._tx() as db:
-            t = db.execute("SELECT * FROM targets WHERE registration_id=? AND plane=?", (registration_id, plane)).fetchone()
-            if t is None:
-                raise KeyError(f"registration {registration_id} has no target for plane {plane!r}")
+            t, session_id = self._target_row_in(db, registration_id, plane)
             target = _target(t)
-            session_id = db.execute("SELECT session_id FROM registrations WHERE id=?", (registration_id,)).fetchone()[0]
             pose = _matrix(target.T_world_probe if T_world_probe is None else T_world_probe)
             adjusted = not np.allclose(pose, target.T_world_probe, rtol=0, atol=1e-9)
             active = self._active_approval_in(db, session_id, plane)
@@ -755,12 +761,9 @@ class Storage:
         """
         now = time.time()
         with self._tx() as db:
-            t = db.execute("SELECT * FROM targets WHERE registration_id=? AND plane=?", (registration_id, plane)).fetchone()
-            if t is None:
-                raise KeyError(f"registration {registration_id} has no target for plane {plane!r}")
+            t, session_id = self._target_row_in(db, registration_id, plane)
             if t["state"] == "rejected":
                 return RejectOutcome(_target(t), False, None)
-            session_id = db.execute("SELECT session_id FROM registrations WHERE id=?", (registration_id,)).fetchone()[0]
             active = self._active_approval_in(db, session_id, plane)
             if active is not None and active.registration_id != registration_id:
                 active = None  # the plane's pose on the headset comes from another registration: it stays

@@ -60,22 +60,7 @@ _JOINT_BONES = {
     "pelvis": "root",
     "spine": "spine03",
     "thorax": "spine01",
-    "neck": "neck01",
-    "head": "head",
-    "left_collar": "clavicle.L",
-    "right_collar": "clavicle.R",
-    "left_shoulder": "upperarm01.L",
-    "right_shoulder": "upperarm01.R",
-    "left_elbow": "lowerarm01.L",
-    "right_elbow": "lowerarm01.R",
-    "left_wrist": "wrist.L",
-    "right_wrist": "wrist.R",
-    "left_hip": "upperleg01.L",
-    "right_hip": "upperleg01.R",
-    "left_knee": "lowerleg01.L",
-    "right_knee": "lowerleg01.R",
-    "left_ankle": "foot.L",
-    "right_ankle": "foot.R",
+    **{name: bone for name, bone in _POSE_BONES.items() if not name.startswith("spine_")},
 }
 # First bone of each part; every other bone belongs to its nearest listed ancestor.
 _PART_ROOTS = {

@@ -34,11 +34,8 @@ PART_NAMES: tuple[str, ...] = (
 PART_INDEX: Mapping[str, int] = {n: i for i, n in enumerate(PART_NAMES)}
 TORSO_PARTS: tuple[str, ...] = ("upper_torso", "lower_torso")
 
-#: Canonical joints every body model reports, in this order.
-JOINT_NAMES: tuple[str, ...] = (
-    "pelvis",
-    "spine",
-    "thorax",
+# The neck, head and limb joints, which both tuples below share in this order.
+_HEAD_AND_LIMB_JOINTS: tuple[str, ...] = (
     "neck",
     "head",
     "left_collar",
@@ -56,31 +53,14 @@ JOINT_NAMES: tuple[str, ...] = (
     "left_ankle",
     "right_ankle",
 )
+
+#: Canonical joints every body model reports, in this order.
+JOINT_NAMES: tuple[str, ...] = ("pelvis", "spine", "thorax", *_HEAD_AND_LIMB_JOINTS)
 JOINT_INDEX: Mapping[str, int] = {n: i for i, n in enumerate(JOINT_NAMES)}
 
 #: Joints whose rotation is a pose parameter, in this order. Each rotation is an
 #: axis-angle relative to the parent, expressed in B-aligned axes of the rest pose.
-POSE_JOINTS: tuple[str, ...] = (
-    "spine_lower",
-    "spine_middle",
-    "spine_upper",
-    "neck",
-    "head",
-    "left_collar",
-    "right_collar",
-    "left_shoulder",
-    "right_shoulder",
-    "left_elbow",
-    "right_elbow",
-    "left_wrist",
-    "right_wrist",
-    "left_hip",
-    "right_hip",
-    "left_knee",
-    "right_knee",
-    "left_ankle",
-    "right_ankle",
-)
+POSE_JOINTS: tuple[str, ...] = ("spine_lower", "spine_middle", "spine_upper", *_HEAD_AND_LIMB_JOINTS)
 POSE_INDEX: Mapping[str, int] = {n: i for i, n in enumerate(POSE_JOINTS)}
 
 
