@@ -41,6 +41,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except PipgError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # an unwritable --out, a full disk, a busy port: the system's words suffice
+        where = f": {e.filename}" if e.filename else ""
+        print(f"error: {e.strerror or e}{where}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -3,7 +3,7 @@
 It is the demo's headset and the protocol's executable documentation (docs/protocol.md):
 everything a real headset does, in order, with aiortc and httpx:
 
-1. simulate a patient and a capture (``pipeline.synthetic``; every image says SIMULATION);
+1. simulate a patient and a capture (``pipeline.synthetic``; every image says SIMULATION, burnt in by ``pipeline.synthetic.render.burn_label``);
 2. optionally create the session (``POST /api/sessions``) and print both tokens;
 3. connect over WebRTC (:class:`backend.webrtc.client.HeadsetClient`): two send-only video
    tracks, first-person camera then ultrasound, and the ``pipg`` data channel; ``hello``;
@@ -54,22 +54,12 @@ from backend.webrtc.messages import (
     TargetWithdrawn,
 )
 from pipeline.errors import PipgError
+from pipeline.synthetic.render import burn_label
 
 log = logging.getLogger(__name__)
 
-#: Burnt into every simulated frame: nobody may mistake it for a patient.
-LABEL = "SIMULATION"
 CLIENT_NAME = "pipg-headset-sim"
 TERMINAL_STATES = ("done", "failed", "cancelled")
-
-
-def burn_label(image: np.ndarray, text: str = LABEL) -> np.ndarray:
-    """Write ``text`` in the top-left corner of an (H,W,3) uint8 image, on a dark box, in place."""
-    scale = max(0.35, image.shape[1] / 640)
-    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
-    cv2.rectangle(image, (4, 4), (12 + w, 12 + h + base), (0, 0, 0), thickness=-1)
-    cv2.putText(image, text, (8, 8 + h), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 220, 0), 1, cv2.LINE_AA)
-    return image
 
 
 def wxyz(R: np.ndarray) -> np.ndarray:
@@ -558,7 +548,6 @@ __all__ = [
     "HeadsetSimReport",
     "SimVideoTrack",
     "UltrasoundSimulator",
-    "burn_label",
     "describe_target",
     "run_headset",
     "wxyz",

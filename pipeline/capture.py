@@ -177,8 +177,8 @@ def _check_array(name: str, a: Any, shape: tuple[int | None, ...], kind: str = "
         want = "(" + ",".join("N" if s is None else str(s) for s in shape) + ")"
         raise CaptureError(f"{name}: expected shape {want}, got {tuple(a.shape)}")
     if kind == "f":
-        if not np.issubdtype(a.dtype, np.number):
-            raise CaptureError(f"{name}: expected numbers, got dtype {a.dtype}")
+        if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+            raise CaptureError(f"{name}: expected real numbers, got dtype {a.dtype}")
         if not np.all(np.isfinite(a)):
             bad = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
             raise CaptureError(f"{name}: {bad} non-finite value(s) (NaN or inf)")
@@ -233,8 +233,9 @@ def validate_capture(capture: Capture, limits: CaptureLimits = CaptureLimits()) 
     extent = float(np.max(hi - lo))
     if extent > _MAX_SCENE_EXTENT_M:
         raise CaptureError(
-            f"point cloud spans {extent:.1f} units across; it looks like millimetres, "
-            "but PIPG expects metres (divide the coordinates by 1000)"
+            f"point cloud spans {extent:.1f} units across, more than a room ({_MAX_SCENE_EXTENT_M:g} m); "
+            "it looks like millimetres or centimetres, but PIPG expects metres "
+            "(divide millimetres by 1000, centimetres by 100)"
         )
     if pc.normals is not None:
         _check_array("pointcloud.normals", pc.normals, (n, 3))
@@ -335,6 +336,22 @@ def _as_matrix(name: str, value: Any, shape: tuple[int, int]) -> np.ndarray:
     return _check_array(name, a, shape)
 
 
+def _is_real(a: np.ndarray) -> bool:
+    return bool(np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer))
+
+
+def _as_number(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise CaptureError(f"{name}: expected a number (seconds), got {value!r}")
+    return float(value)
+
+
+def _as_names(name: str, a: np.ndarray) -> tuple[str, ...]:
+    if a.ndim != 1 or a.dtype.kind not in "US":
+        raise CaptureError(f"{name}: expected a 1-D array of strings, got shape {a.shape} dtype {a.dtype}")
+    return tuple(str(s) for s in a)
+
+
 def _require(d: Mapping[str, Any], key: str, where: str) -> Any:
     if key not in d:
         raise CaptureError(f"{where}: missing required key {key!r}")
@@ -384,6 +401,9 @@ def _load(src: _Source, limits: CaptureLimits) -> Capture:
             raise CaptureError(f"{rel}: not a readable image")
         image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         w, h = vj.get("width"), vj.get("height")
+        for key, value in (("width", w), ("height", h)):
+            if value is not None and (not isinstance(value, int) or isinstance(value, bool)):
+                raise CaptureError(f"{where}: {key!r} must be an integer number of pixels, got {value!r}")
         if (w, h) != (None, None) and (w, h) != (image.shape[1], image.shape[0]):
             raise CaptureError(f"{where}: manifest says {w}x{h} but {rel} is {image.shape[1]}x{image.shape[0]}")
         views.append(
@@ -392,7 +412,7 @@ def _load(src: _Source, limits: CaptureLimits) -> Capture:
                 image=image,
                 K=_as_matrix(f"view {vid!r}: K", _require(vj, "K", where), (3, 3)),
                 T_world_camera=_as_matrix(f"view {vid!r}: T_world_camera", _require(vj, "T_world_camera", where), (4, 4)),
-                timestamp=float(vj.get("timestamp", 0.0)),
+                timestamp=_as_number(f"{where}: timestamp", vj.get("timestamp", 0.0)),
             )
         )
 
@@ -401,7 +421,7 @@ def _load(src: _Source, limits: CaptureLimits) -> Capture:
     if "points" not in pcz:
         raise CaptureError(f"{pc_rel}: missing the 'points' array")
     pointcloud = PointCloud(
-        points=pcz["points"].astype(np.float32, copy=False) if np.issubdtype(pcz["points"].dtype, np.number) else pcz["points"],
+        points=pcz["points"].astype(np.float32, copy=False) if _is_real(pcz["points"]) else pcz["points"],
         normals=pcz.get("normals"),
         colors=pcz.get("colors"),
         confidence=pcz.get("confidence"),
@@ -427,20 +447,26 @@ def _load(src: _Source, limits: CaptureLimits) -> Capture:
                 vertices=z["vertices"],
                 faces=z["faces"],
                 part_labels=z["part_labels"],
-                part_names=tuple(str(s) for s in z["part_names"]),
+                part_names=_as_names(f"{rel}: part_names", z["part_names"]),
                 joints=z["joints"],
-                joint_names=tuple(str(s) for s in z["joint_names"]),
+                joint_names=_as_names(f"{rel}: joint_names", z["joint_names"]),
                 source=str(pj.get("source", "unknown")),
                 params={k: v for k, v in z.items() if k not in reserved},
             )
         )
 
+    metadata = manifest.get("metadata") or {}
+    if not isinstance(metadata, dict):
+        raise CaptureError(f"{MANIFEST}: 'metadata' must be a JSON object, got {type(metadata).__name__}")
+    posture_hint = manifest.get("posture_hint")
+    if posture_hint is not None and not isinstance(posture_hint, str):
+        raise CaptureError(f"{MANIFEST}: 'posture_hint' must be a string or null, got {posture_hint!r}")
     capture = Capture(
         views=tuple(views),
         pointcloud=pointcloud,
         priors=tuple(priors),
-        posture_hint=manifest.get("posture_hint"),
-        metadata=manifest.get("metadata") or {},
+        posture_hint=posture_hint,
+        metadata=metadata,
     )
     validate_capture(capture, limits)
     return capture
@@ -516,6 +542,41 @@ def _write_tree(capture: Capture, root: Path, extras: Mapping[str, bytes]) -> No
     (root / MANIFEST).write_text(json.dumps(manifest, indent=1))
 
 
+def check_destination(path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
+    """Check that a capture can be saved at ``path`` before any work goes into making it.
+
+    Creates the parent directory. Only an existing *capture* may be overwritten, so that a
+    mistyped path never replaces someone's other files.
+
+    Raises:
+        CaptureError: ``path`` exists (and ``overwrite`` is off, or it is not a capture), or
+            its parent cannot be created.
+    """
+    dest = Path(path)
+    if dest.exists():
+        if not overwrite:
+            raise CaptureError(f"{dest} already exists (overwrite it with --overwrite, or overwrite=True)")
+        if not _holds_capture(dest):
+            raise CaptureError(f"{dest} exists and is not a PIPG capture; refusing to replace it")
+    if dest.parent.exists() and not dest.parent.is_dir():
+        raise CaptureError(f"cannot write into {dest.parent}: not a directory")
+    try:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CaptureError(f"cannot create {dest.parent}: {e.strerror or e}") from None
+    return dest
+
+
+def _holds_capture(path: Path) -> bool:
+    if path.is_dir():
+        return (path / MANIFEST).is_file()
+    try:
+        with zipfile.ZipFile(path) as zf:
+            return any(PurePosixPath(n).name == MANIFEST for n in zf.namelist())
+    except (zipfile.BadZipFile, OSError):
+        return False
+
+
 def save_capture(
     capture: Capture,
     path: str | os.PathLike[str],
@@ -538,11 +599,11 @@ def save_capture(
         The path written.
     """
     validate_capture(capture, limits)
-    dest = Path(path)
-    if dest.exists() and not overwrite:
-        raise CaptureError(f"{dest} already exists (pass overwrite to replace it)")
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
+    dest = check_destination(path, overwrite=overwrite)
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
+    except OSError as e:
+        raise CaptureError(f"cannot write a capture in {dest.parent}: {e.strerror or e}") from None
     try:
         tree = tmp / "capture"
         tree.mkdir(mode=0o755)

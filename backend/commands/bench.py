@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from backend.commands.arg_types import non_negative_int, positive_int
+
 #: ``--quick``: subjects and simulator preset (explicit --n / --preset win).
 QUICK_SUBJECTS = 2
 QUICK_PRESET = "small"
@@ -27,8 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             "and box plots to --out and prints the tables."
         ),
     )
-    p.add_argument("--n", type=int, default=None, help="number of subjects (default 10; --quick: 2)")
-    p.add_argument("--seed", type=int, default=0, help="the same seed gives the same cohort, captures and novices (default 0)")
+    p.add_argument("--n", type=positive_int, default=None, help="number of subjects (default 10; --quick: 2)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="the same seed gives the same cohort, captures and novices (default 0)")
     p.add_argument("--quick", action="store_true", help=f"{QUICK_SUBJECTS} subjects on the '{QUICK_PRESET}' simulator preset")
     p.add_argument("--out", default=DEFAULT_OUT, help=f"report directory (default {DEFAULT_OUT}/)")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty --out")
@@ -51,7 +53,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--compliance-spin-deg", type=float, default=5.0, help="novice's spin error SD in degrees (default 5)")
     p.add_argument("--push", choices=PUSH_DIRECTIONS, default="normal", help="e_depth: push the probe onto the skin along the predicted skin normal (default) or beam")
     p.add_argument(
-        "--threads", type=int, default=1, help="torch intra-op threads during the run (default 1: the same figures on any machine; 0: torch's default)"
+        "--threads", type=non_negative_int, default=1, help="torch intra-op threads during the run (default 1: the same figures on any machine; 0: torch's default)"
     )
     p.add_argument("--no-stratify", action="store_true", help="take the first subjects drawn instead of alternating sex and BMI band")
     p.set_defaults(func=run)

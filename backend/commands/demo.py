@@ -13,6 +13,8 @@ the simulated headset print it. Ctrl-C stops everything. Everything is a SIMULAT
 from __future__ import annotations
 
 import argparse
+
+from backend.commands.arg_types import non_negative_int, port, positive_int
 import asyncio
 import contextlib
 import ipaddress
@@ -46,16 +48,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="service + expert console + simulated headset: open the printed URL",
                        description=DESCRIPTION)  # fmt: skip
     p.add_argument("--host", default="127.0.0.1", help="address the service and the console listen on (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8000, help="the service's port (default 8000; 0: any free port)")
-    p.add_argument("--viser-port", type=int, default=8081, help="the 3D console's port (default 8081; busy: the next free one)")
+    p.add_argument("--port", type=port, default=8000, help="the service's port (default 8000; 0: any free port)")
+    p.add_argument("--viser-port", type=port, default=8081, help="the 3D console's port (default 8081; busy: the next free one)")
     p.add_argument("--posture", choices=POSTURES, default="supine", help="the synthetic patient's posture")
-    p.add_argument("--seed", type=int, default=0, help="the same seed gives the same patient")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="the same seed gives the same patient")
     p.add_argument("--preset", choices=("small", "default"), default="small",
                    help="simulator preset (default small: quicker capture and registration)")  # fmt: skip
     p.add_argument("--data-dir", default=None, help="where the service stores the session (default: a temporary directory)")
     p.add_argument("--loopback", action="store_true", default=None,
                    help="WebRTC over 127.0.0.1 (automatic where loopback is the only interface)")  # fmt: skip
-    p.add_argument("--exit-after-approvals", type=int, default=None, metavar="N",
+    p.add_argument("--exit-after-approvals", type=positive_int, default=None, metavar="N",
                    help="stop once the headset has received N approved targets (scripted runs)")  # fmt: skip
     p.add_argument("--timeout", type=float, default=None, metavar="S",
                    help="stop after S seconds (exit status 1 if --exit-after-approvals was not reached)")  # fmt: skip

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from backend.commands.arg_types import non_negative_int, positive_int
+
 DESCRIPTION = """\
 Acts as a headset: simulates a patient and a capture, connects to the service over
 WebRTC (first-person and ultrasound video, the 'pipg' data channel), uploads the
@@ -23,11 +25,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--create", action="store_true", help="create a session and print its id and both tokens")
     p.add_argument("--operator-token", default=None, help="for --create on a server started with --operator-token")
     p.add_argument("--posture", choices=POSTURES, default="supine", help="the simulated patient's posture")
-    p.add_argument("--seed", type=int, default=0, help="the same seed gives the same patient and capture")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="the same seed gives the same patient and capture")
     p.add_argument("--preset", choices=("small", "default"), default="default", help="simulator preset (small: fast)")
     p.add_argument("--loopback", action="store_true",
                    help="offer 127.0.0.1 ICE candidates (for a server on this machine run with --webrtc-loopback)")  # fmt: skip
-    p.add_argument("--exit-after-approvals", type=int, default=None, metavar="N",
+    p.add_argument("--exit-after-approvals", type=positive_int, default=None, metavar="N",
                    help="exit after N distinct approved targets (default: run until Ctrl-C)")  # fmt: skip
     p.add_argument("--no-register", action="store_true", help="do not request the registration (the expert will)")
     p.add_argument("--fps", type=float, default=10.0, help="frame rate of both video tracks (default 10)")

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+
+from backend.commands.arg_types import port, positive_int
 import ipaddress
 import logging
 
@@ -12,7 +14,7 @@ log = logging.getLogger(__name__)
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("serve", help="run the service (HTTP API, WebRTC headset link, jobs)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8000, help="TCP port (default 8000)")
+    p.add_argument("--port", type=port, default=8000, help="TCP port (default 8000)")
     p.add_argument("--data-dir", default=None, help="where sessions are stored (default $PIPG_DATA_DIR or ./pipg-data)")
     p.add_argument(
         "--webrtc-loopback",
@@ -22,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "interface; $PIPG_WEBRTC_LOOPBACK=1)",
     )
     p.add_argument("--max-upload-mb", type=float, default=None, help="largest capture upload (default 512)")
-    p.add_argument("--max-jobs", type=int, default=None, help="registrations running at once (default 2)")
+    p.add_argument("--max-jobs", type=positive_int, default=None, help="registrations running at once (default 2)")
     p.add_argument("--ice-server", action="append", default=None, help="STUN/TURN URL (repeatable; default none)")
     p.add_argument(
         "--operator-token",

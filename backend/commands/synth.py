@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+
+from backend.commands.arg_types import non_negative_int
 import time
 
 
@@ -11,7 +13,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("synth", help="simulate a capture of a synthetic patient (labelled as simulation)")
     p.add_argument("--posture", choices=POSTURES, default="supine")
-    p.add_argument("--seed", type=int, default=0, help="the same seed gives the same patient and capture")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="the same seed gives the same patient and capture")
     p.add_argument("--out", required=True, help="output capture directory, or a path ending in .zip")
     p.add_argument("--preset", default="default", help="default (640x480, ~150k points) or small (fast)")
     p.add_argument("--no-priors", action="store_true", help="leave out the simulated mesh-recovery priors")
@@ -20,14 +22,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from backend.commands.progress_bar import ProgressBar
-    from pipeline.errors import PipgError
+    from pipeline.capture import check_destination
     from pipeline.synthetic.generate import preset, synthesize, write_case
 
-    if Path(args.out).exists() and not args.overwrite:
-        raise PipgError(f"{args.out} already exists (pass --overwrite to replace it)")
+    check_destination(args.out, overwrite=args.overwrite)  # before the simulation, not after it
     config = preset(args.preset, posture=args.posture, seed=args.seed, with_priors=not args.no_priors)
     t0 = time.perf_counter()
     with ProgressBar(f"simulating {args.posture} (seed {args.seed})") as bar:

@@ -32,7 +32,7 @@ from pipeline.synthetic.depth_sensor import (
 from pipeline.synthetic.headset import Intrinsics, TrajectoryConfig, capture_poses
 from pipeline.synthetic.hmr import HMRConfig, simulate_priors
 from pipeline.synthetic.postures import posture_params
-from pipeline.synthetic.render import render_rgb
+from pipeline.synthetic.render import burn_label, render_rgb
 from pipeline.synthetic.scene import BedConfig, Scene, build_scene
 from pipeline.synthetic.subjects import Subject, sample_subject, synthetic_body
 
@@ -118,6 +118,9 @@ class SyntheticCase:
         }
         ply = io.BytesIO()
         body.trimesh().export(ply, file_type="ply")
+        # PLY headers allow comment lines after the format line; trimesh offers no hook for one.
+        magic, fmt, rest = ply.getvalue().split(b"\n", 2)
+        mesh_ply = b"\n".join([magic, fmt, f"comment {SIMULATION_NOTICE}".encode(), rest])
         arrays = io.BytesIO()
         np.savez_compressed(
             arrays,
@@ -133,7 +136,7 @@ class SyntheticCase:
             "gt/landmarks.json": json.dumps(skeleton.to_json()).encode(),
             "gt/targets.json": json.dumps(targets_to_json(targets), indent=1).encode(),
             "gt/subject.json": json.dumps(subject, indent=1).encode(),
-            "gt/mesh.ply": ply.getvalue(),
+            "gt/mesh.ply": mesh_ply,
             "gt/body.npz": arrays.getvalue(),
         }
 
@@ -160,7 +163,7 @@ def synthesize(config: SynthConfig = SynthConfig(), progress: ProgressCallback |
     views = []
     for i, T in enumerate(poses):
         steps("rgb", i / n)
-        image = render_rgb(scene, config.rgb.K, T, config.rgb.width, config.rgb.height)
+        image = burn_label(render_rgb(scene, config.rgb.K, T, config.rgb.width, config.rgb.height))
         views.append(CameraView(f"{i:03d}", image, config.rgb.K, reported[i], timestamp=i * config.trajectory.interval_s))
 
     face_colors = (scene.albedo() * 255).astype(np.uint8)

@@ -9,11 +9,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import trimesh
 
 from pipeline.synthetic.scene import FLOOR, Scene
 
+#: Burnt into every simulated image: nobody may mistake it for a patient.
+SIMULATION_LABEL = "SIMULATION"
 _LIGHT = np.array([0.35, -0.25, 1.0]) / np.linalg.norm([0.35, -0.25, 1.0])
 _BACKGROUND = np.array([0.80, 0.82, 0.84])
 
@@ -109,3 +112,12 @@ def shade(scene: Scene, hits: RayHits) -> np.ndarray:
 def render_rgb(scene: Scene, K: np.ndarray, T_world_camera: np.ndarray, width: int, height: int) -> np.ndarray:
     """(H,W,3) uint8 RGB view of the scene."""
     return shade(scene, cast(scene, K, T_world_camera, width, height))
+
+
+def burn_label(image: np.ndarray, text: str = SIMULATION_LABEL) -> np.ndarray:
+    """Write ``text`` in the top-left corner of an (H,W,3) uint8 image, on a dark box, in place."""
+    scale = max(0.35, image.shape[1] / 640)
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    cv2.rectangle(image, (4, 4), (12 + w, 12 + h + base), (0, 0, 0), thickness=-1)
+    cv2.putText(image, text, (8, 8 + h), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 220, 0), 1, cv2.LINE_AA)
+    return image

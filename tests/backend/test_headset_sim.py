@@ -24,7 +24,6 @@ from backend.headset_sim import (
     FirstPersonPath,
     HeadsetSimConfig,
     UltrasoundSimulator,
-    burn_label,
     describe_target,
     run_headset,
     wxyz,
@@ -73,12 +72,6 @@ def test_wxyz_and_target_description():
     assert np.allclose(wxyz(turned), [math.cos(math.pi / 4), 0, 0, -math.sin(math.pi / 4)]), "w is never negative"
     msg = TargetApproved("plax", make_transform(R, [0.5, -0.0283, 0.839]), "a1", "r1")
     assert describe_target(msg) == "plax: position (500.0, -28.3, 839.0) mm, wxyz (0.7071, 0.0000, 0.0000, 0.7071), approval a1"
-
-
-def test_burn_label_writes_in_the_corner_only():
-    img = np.zeros((240, 320, 3), np.uint8)
-    burn_label(img)
-    assert img[:40, :150].any() and not img[60:].any()
 
 
 def test_config_and_arguments():

@@ -47,7 +47,12 @@ def small_capture(rng, n_views=3, n_points=500) -> Capture:
     )
     return Capture(
         views=views,
-        pointcloud=PointCloud(pts, normals=normals.astype(np.float32), colors=rng.integers(0, 255, (n_points, 3), dtype=np.uint8)),
+        pointcloud=PointCloud(
+            pts,
+            normals=normals.astype(np.float32),
+            colors=rng.integers(0, 255, (n_points, 3), dtype=np.uint8),
+            confidence=rng.random(n_points).astype(np.float32),
+        ),
         priors=(prior,),
         posture_hint="supine",
         metadata={"simulation": {"seed": 1}},
@@ -67,6 +72,7 @@ def test_round_trip(tmp_path, rng, suffix):
     assert np.array_equal(back.pointcloud.points, cap.pointcloud.points)
     assert np.allclose(back.pointcloud.normals, cap.pointcloud.normals)
     assert np.array_equal(back.pointcloud.colors, cap.pointcloud.colors)
+    assert np.array_equal(back.pointcloud.confidence, cap.pointcloud.confidence)
     (p,) = back.priors
     assert p.view == "001" and p.part_names == cap.priors[0].part_names and p.source == "test"
     assert np.array_equal(p.part_labels, cap.priors[0].part_labels)
@@ -96,6 +102,20 @@ def test_save_refuses_to_overwrite_and_replaces_atomically(tmp_path, rng):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cap"], "no temporary left behind"
 
 
+def test_only_a_capture_is_ever_overwritten(tmp_path, rng):
+    cap = small_capture(rng)
+    (tmp_path / "notes.txt").write_text("precious")
+    (tmp_path / "photos").mkdir()
+    for other in (tmp_path / "notes.txt", tmp_path / "photos"):
+        with pytest.raises(CaptureError, match="is not a PIPG capture; refusing to replace it"):
+            save_capture(cap, other, overwrite=True)
+    assert (tmp_path / "notes.txt").read_text() == "precious" and (tmp_path / "photos").is_dir()
+    with pytest.raises(CaptureError, match="not a directory"):
+        save_capture(cap, tmp_path / "notes.txt" / "cap")
+    zipped = save_capture(cap, tmp_path / "cap.zip")
+    assert save_capture(cap, zipped, overwrite=True) == zipped, "a capture .zip may be replaced"
+
+
 def test_failed_write_leaves_nothing(tmp_path, rng):
     cap = small_capture(rng)
     with pytest.raises(CaptureError, match="escapes"):
@@ -118,6 +138,7 @@ def _with_view(cap, **changes):
         (lambda c: dataclasses.replace(c, pointcloud=PointCloud(np.zeros((5, 2), np.float32))), r"expected shape \(N,3\)"),
         (lambda c: dataclasses.replace(c, pointcloud=PointCloud(c.pointcloud.points, normals=np.zeros((3, 3)))), "normals"),
         (lambda c: dataclasses.replace(c, pointcloud=PointCloud(c.pointcloud.points * 1000)), "millimetres"),
+        (lambda c: dataclasses.replace(c, pointcloud=PointCloud(c.pointcloud.points.astype(np.complex64))), "real numbers"),
         (lambda c: dataclasses.replace(c, pointcloud=PointCloud(np.zeros((0, 3), np.float32))), "empty"),
         (lambda c: dataclasses.replace(c, views=()), "no views"),
         (lambda c: _with_view(c, image=np.zeros((4, 4), np.uint8)), "uint8 RGB"),
@@ -193,6 +214,49 @@ def test_manifest_checks(tmp_path, rng):
     (d / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(CaptureError, match="'format' must be"):
         load_capture(d)
+
+
+def _edit_manifest(d, edit):
+    m = json.loads((d / "manifest.json").read_text())
+    edit(m)
+    (d / "manifest.json").write_text(json.dumps(m))
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda m: m["views"][0].update(timestamp="noon"), r"views\[0\]: timestamp: expected a number"),
+        (lambda m: m["views"][0].update(timestamp=None), r"timestamp: expected a number"),
+        (lambda m: m["views"][0].update(width="64"), r"'width' must be an integer number of pixels"),
+        (lambda m: m.update(metadata=["a", "list"]), r"'metadata' must be a JSON object"),
+        (lambda m: m.update(posture_hint=3), r"'posture_hint' must be a string or null"),
+        (lambda m: m.update(views={}), r"'views' must be a list"),
+    ],
+)
+def test_manifest_values_of_the_wrong_type(tmp_path, rng, edit, message):
+    d = _saved(tmp_path, rng)
+    _edit_manifest(d, edit)
+    with pytest.raises(CaptureError, match=message):
+        load_capture(d)
+
+
+def test_prior_names_must_be_string_arrays(tmp_path, rng):
+    d = _saved(tmp_path, rng)
+    (prior_file,) = (d / "priors").glob("*.npz")
+    with np.load(prior_file) as z:
+        arrays = dict(z)
+    arrays["part_names"] = np.array("head")
+    np.savez(prior_file, **arrays)
+    with pytest.raises(CaptureError, match=r"part_names: expected a 1-D array of strings"):
+        load_capture(d)
+
+
+def test_load_enforces_the_limits(tmp_path, rng):
+    d = _saved(tmp_path, rng)
+    with pytest.raises(CaptureError, match="3 views; the limit is 2"):
+        load_capture(d, CaptureLimits(max_views=2))
+    with pytest.raises(CaptureError, match="500 points; the limit is 100"):
+        load_capture(d, CaptureLimits(max_points=100))
 
 
 @pytest.mark.parametrize("entry", ["../evil.txt", "/abs/evil.txt", "a/../../evil.txt"])

@@ -27,3 +27,21 @@ def test_synth_refuses_to_overwrite_and_bad_options(tmp_path):
     assert (out / "keep.txt").read_text() == "mine"
     r = pipg("synth", "--preset", "huge", "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and "unknown simulator preset" in r.stderr
+
+
+def test_synth_checks_the_destination_and_numbers_before_simulating(tmp_path):
+    (tmp_path / "notes.txt").write_text("precious")
+    r = pipg("synth", "--preset", "small", "--out", str(tmp_path / "notes.txt"), "--overwrite")
+    assert r.returncode == 2 and "not a PIPG capture" in r.stderr and "Traceback" not in r.stderr
+    assert (tmp_path / "notes.txt").read_text() == "precious"
+    r = pipg("synth", "--preset", "small", "--out", str(tmp_path / "notes.txt" / "cap"))
+    assert r.returncode == 2 and "not a directory" in r.stderr and "Traceback" not in r.stderr
+    assert "simulating" not in r.stderr, "the destination is checked before any simulation runs"
+    r = pipg("synth", "--preset", "small", "--seed", "-1", "--out", str(tmp_path / "x"))
+    assert r.returncode == 2 and "expected an integer >= 0" in r.stderr
+
+
+def test_an_unwritable_output_is_an_error_not_a_traceback(tmp_path):
+    (tmp_path / "file").write_text("")
+    r = pipg("body", "--out", str(tmp_path / "file" / "body.ply"))
+    assert r.returncode == 2 and r.stderr.startswith("error:") and "Traceback" not in r.stderr

@@ -3,11 +3,13 @@ import json
 import numpy as np
 import trimesh
 
+from pipeline.anatomy import ThoracicSkeleton
 from pipeline.capture import load_capture, read_ground_truth
 from pipeline.geometry import invert_transform, transform_points
+from pipeline.guidance import planes_for, targets_from_json
 from pipeline.synthetic.generate import preset, synthesize, write_case
 from pipeline.synthetic.render import cast
-from pipeline.synthetic.scene import PILLOW, SHEET
+from pipeline.synthetic.scene import PILLOW, SHEET, SKIN
 
 
 def test_same_seed_same_capture():
@@ -29,8 +31,28 @@ def test_capture_is_labelled_as_simulation_and_round_trips(small_case, tmp_path)
     assert cap.posture_hint == small_case.config.posture
     subject = json.loads(read_ground_truth(path, "subject.json"))
     assert subject["posture"] == small_case.config.posture and "SIMULATION" in subject["notice"]
-    mesh = trimesh.load(trimesh.util.wrap_as_stream(read_ground_truth(path, "mesh.ply")), file_type="ply")
+    ply = read_ground_truth(path, "mesh.ply")
+    assert b"comment SIMULATION" in ply.split(b"end_header")[0]
+    mesh = trimesh.load(trimesh.util.wrap_as_stream(ply), file_type="ply")
     assert np.allclose(mesh.vertices, small_case.scene.body.vertices, atol=1e-5)
+
+
+def test_ground_truth_landmarks_and_targets_follow_the_true_body(small_case, tmp_path):
+    """gt/landmarks.json and gt/targets.json hold the rules applied to the true body, in the result formats."""
+    path = write_case(small_case, tmp_path / "cap")
+    skeleton = ThoracicSkeleton.from_json(json.loads(read_ground_truth(path, "landmarks.json")))
+    targets = targets_from_json(json.loads(read_ground_truth(path, "targets.json")))
+    true_skeleton, true_targets = small_case.ground_truth_guidance()
+    assert skeleton.landmarks.keys() == true_skeleton.landmarks.keys()
+    for name, point in true_skeleton.landmarks.items():
+        assert np.allclose(skeleton.landmarks[name], point, atol=1e-9), name
+    assert [t.plane for t in targets] == [t.plane for t in true_targets]
+    assert {t.plane for t in targets} == set(planes_for(small_case.config.posture, "all"))
+    skin = small_case.scene.body.trimesh()
+    for t, true in zip(targets, true_targets):
+        assert np.allclose(t.T_world_probe, true.T_world_probe, atol=1e-9), t.plane
+        _, dist, _ = trimesh.proximity.closest_point(skin, t.position[None])
+        assert dist[0] < 0.01, f"{t.plane} is {dist[0] * 1000:.1f} mm from the true skin"
 
 
 def test_points_lie_on_the_surfaces_within_the_noise_model(small_case):
@@ -101,6 +123,30 @@ def test_prior_depth_bias_matches_the_configuration():
     assert 0.6 * hmr.depth_bias_sd < offsets.std() < 1.5 * hmr.depth_bias_sd
 
 
-def test_images_show_a_patient(small_case):
+def _chromaticity(rgb: np.ndarray) -> np.ndarray:
+    rgb = rgb.astype(np.float64)
+    return rgb / np.maximum(rgb.sum(-1, keepdims=True), 1.0)
+
+
+def test_images_show_a_patient_on_a_bed(small_case):
+    """Where a view's rays hit skin the image is skin-coloured, distinct from the sheet around it."""
+    scene = small_case.scene
+    skin_tone = _chromaticity(np.array(scene.skin_tone))
+    for v, T in zip(small_case.capture.views, small_case.true_poses):
+        assert v.image.shape == (240, 320, 3)
+        hits = cast(scene, v.K, T, v.width, v.height)
+        material = np.where(hits.hit, scene.material[np.maximum(hits.face, 0)], -1)
+        material[:40, :150] = -1  # the SIMULATION label
+        chroma = _chromaticity(v.image)
+        skin, sheet = chroma[material == SKIN], chroma[material == SHEET]
+        assert len(skin) > 0.05 * v.width * v.height and len(sheet) > 0.05 * v.width * v.height
+        sheet_tone = sheet.mean(0)
+        closer_to_skin = np.linalg.norm(skin - skin_tone, axis=1) < np.linalg.norm(skin - sheet_tone, axis=1)
+        assert closer_to_skin.mean() > 0.95, f"view {v.id}: the body is not drawn in skin colour"
+
+
+def test_every_image_is_labelled_simulation(small_case):
     for v in small_case.capture.views:
-        assert v.image.shape == (240, 320, 3) and v.image.std() > 20
+        corner = v.image[:40, :150].astype(int)
+        yellow = (corner[..., 0] > 200) & (corner[..., 1] > 150) & (corner[..., 2] < 80)
+        assert yellow.sum() > 50, f"view {v.id} lacks the burnt-in SIMULATION label"
