@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from backend.commands.arg_types import non_negative_int
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from pipeline.registration import MODES
@@ -13,10 +15,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="result directory to write")
     p.add_argument("--mode", choices=MODES, default="full", help="the paper's ablation configurations (default: full)")
     p.add_argument("--priors", default="auto", help="auto (default), capture or pointcloud")
-    p.add_argument("--body-model", default="anny", help="anny (default) or smplx ($PIPG_SMPLX_DIR)")
+    p.add_argument("--body-model", default="anny", help="anny (default) or smplx")
+    p.add_argument("--smplx-dir", default=None, help="folder of the SMPL-X model files (default: $PIPG_SMPLX_DIR)")
     p.add_argument("--preset", default="paper", help="which planes each posture offers: paper (default), reachable, all")
     p.add_argument("--evaluate", action="store_true", help="score against the capture's gt/ (simulated captures only)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing result at --out")
+    p.add_argument(
+        "--threads", type=non_negative_int, default=1,
+        help="torch intra-op threads (default 1: on a busy 2-core machine more threads are far slower; 0: torch's default)",
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 
@@ -33,7 +40,13 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and any(out.iterdir()) and not args.overwrite:
         raise PipgError(f"{out} already exists (pass --overwrite to replace it)")
     capture = load_capture(args.capture)
-    config = RegistrationConfig(mode=args.mode, priors=args.priors, body_model=args.body_model, guidance_preset=args.preset)
+    config = RegistrationConfig(
+        mode=args.mode, priors=args.priors, body_model=args.body_model, smplx_dir=args.smplx_dir, guidance_preset=args.preset
+    )
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     with ProgressBar(f"registering ({args.mode})") as bar:
         result = run_registration(capture, config, progress=bar)
     result.save(out, overwrite=args.overwrite)

@@ -70,7 +70,7 @@ def register(
         targets=targets,
         point_labels=reg.point_labels,
         orphans=reg.orphans,
-        icp={view: {"delta_m": r.delta, "iterations": r.iterations, "converged": r.converged, "rms_before_m": r.rms_before, "rms_after_m": r.rms_after} for view, r in reg.icp.items()},
+        icp={view: {**r.to_json(), "used": view not in reg.rejected_views} for view, r in reg.icp.items()},
         residuals=reg.residuals,
         timings=timings,
         config=config.to_json(),

@@ -27,6 +27,7 @@ class ICPConfig:
     max_vertices: int = 2500  # visible prior vertices used per view (random subset)
     normal_neighbours: int = 12  # k for the point-cloud normals (PCA)
     parts: tuple[str, ...] = ("upper_torso", "lower_torso")  # prior vertices used (empty: all)
+    max_view_deviation: float = 0.25  # m; a view whose joints lie farther from the other views' is left out
 
 
 @dataclass(frozen=True)
@@ -84,12 +85,14 @@ class RegistrationConfig:
         priors: ``auto`` (the capture's priors if it has any, else ``pointcloud``), ``capture``,
             ``pointcloud``, or another provider registered in :mod:`pipeline.registration.priors`.
         body_model: ``anny`` or ``smplx``.
+        smplx_dir: Folder of the SMPL-X model files (``smplx`` only); None reads ``$PIPG_SMPLX_DIR``.
         guidance_preset: Which scan planes are offered per posture (see pipeline.guidance).
     """
 
     mode: Mode = "full"
     priors: str = "auto"
     body_model: str = "anny"
+    smplx_dir: str | None = None
     guidance_preset: str = "paper"
     icp: ICPConfig = ICPConfig()
     segmentation: SegmentationConfig = SegmentationConfig()
@@ -100,3 +103,9 @@ class RegistrationConfig:
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
+
+    def body_model_options(self) -> dict[str, Any]:
+        """Keyword options for :func:`pipeline.body.load_body_model` of :attr:`body_model`."""
+        if self.body_model == "smplx" and self.smplx_dir is not None:
+            return {"model_dir": self.smplx_dir}
+        return {}

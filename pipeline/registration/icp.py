@@ -28,6 +28,10 @@ from pipeline.registration.config import ICPConfig
 from pipeline.registration.priors import ViewPrior
 
 
+#: Fewer matched vertices than this cannot place a prior along its axis.
+MIN_CORRESPONDENCES = 10
+
+
 def estimate_normals(points: np.ndarray, tree: cKDTree, k: int) -> np.ndarray:
     """(N,3) unit normals by PCA of each point's k nearest neighbours (unoriented).
 
@@ -95,6 +99,34 @@ class ICPResult:
     rms_before: float
     rms_after: float
 
+    def failure(self, config: ICPConfig) -> str | None:
+        """Why this view's depth cannot be trusted, or None when it can.
+
+        A prior with almost no depth points near it (the camera pose is wrong, or the
+        mesh recovery missed the patient) or whose offset ran into the clip limit would
+        pull the fusion and the fit toward a wrong place: such a view is left out.
+        """
+        if self.correspondences < MIN_CORRESPONDENCES:
+            return f"only {self.correspondences} depth points lie within {config.max_correspondence:.2f} m of its prior"
+        if not config.delta_min < self.delta < config.delta_max:
+            return f"its depth offset ran into the limit ({self.delta:+.2f} m)"
+        return None
+
+    def to_json(self) -> dict[str, float | int | bool | None]:
+        """The result.json entry; residuals that could not be measured are null."""
+
+        def finite(x: float) -> float | None:
+            return x if np.isfinite(x) else None
+
+        return {
+            "delta_m": self.delta,
+            "iterations": self.iterations,
+            "converged": self.converged,
+            "correspondences": self.correspondences,
+            "rms_before_m": finite(self.rms_before),
+            "rms_after_m": finite(self.rms_after),
+        }
+
 
 def visible_vertices(prior: ViewPrior) -> np.ndarray:
     """Indices of the prior's vertices facing its camera (the only ones the depth camera can see)."""
@@ -116,7 +148,7 @@ def depth_icp(
         dist, idx = cloud.tree.query(moved, distance_upper_bound=config.max_correspondence)
         ok = np.isfinite(dist)
         n_corr = int(ok.sum())
-        if n_corr < 10:
+        if n_corr < MIN_CORRESPONDENCES:
             break
         q, n, m = cloud.points[idx[ok]], cloud.normals[idx[ok]], vertices[ok]
         c = n @ d

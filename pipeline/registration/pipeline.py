@@ -28,7 +28,7 @@ from pipeline.registration.icp import CloudIndex, ICPResult, register_priors
 from pipeline.registration.prior_fit import PriorFit, fit_priors
 from pipeline.registration.priors import RegistrationError, ViewPrior, get_provider
 from pipeline.registration.scene_analysis import Plane, find_bed_plane, support_mask
-from pipeline.registration.segmentation import UNLABELLED, find_orphans, near_priors, segment_points
+from pipeline.registration.segmentation import UNLABELLED, Segmentation, find_orphans, near_priors, segment_points
 
 MIN_POINTS = 500  # fewer points near the patient cannot constrain a body
 
@@ -47,9 +47,11 @@ class BodyRegistration:
         icp: ICP outcome per view id.
         prior_fit: The fused prior.
         fit_log: Loss breakdown of the final fit.
-        residuals: Statistics of the distance from labelled points to the fitted surface (m).
+        residuals: Statistics of the distance from labelled points to the nearest fitted vertex (m).
         timings: Seconds per stage.
         warnings: Things a user should know (e.g. posture hint disagrees).
+        segmentation: The segmentation stage's output: the prior vote, before the fit relabels the points.
+        rejected_views: Views whose prior the ICP could not place, left out of fusion and fitting.
     """
 
     params: BodyParams
@@ -64,6 +66,8 @@ class BodyRegistration:
     residuals: dict[str, float]
     timings: dict[str, float]
     warnings: list[str] = field(default_factory=list)
+    segmentation: Segmentation | None = None
+    rejected_views: tuple[str, ...] = ()
 
 
 class _Timer:
@@ -94,9 +98,14 @@ def _check_cloud(capture: Capture, priors: list[ViewPrior], margin: float, patie
         raise RegistrationError(f"the point cloud has {len(pts)} points; at least {MIN_POINTS} are needed")
     near = near_priors(pts, priors, margin) & patient
     if near.sum() < MIN_POINTS:
+        n_off_bed = int(patient.sum())
+        if near.sum() >= 0.2 * n_off_bed:  # most of what is off the bed is on the patient: there is just too little
+            why = "the point cloud is too sparse on the patient (accumulate more depth frames)"
+        else:
+            why = "the point cloud and the priors do not overlap (check the camera poses and units)"
         raise RegistrationError(
-            f"only {int(near.sum())} of {len(pts)} points lie off the bed within {margin:.2f} m of the body priors: "
-            "the point cloud and the priors do not overlap (check the camera poses and units)"
+            f"only {int(near.sum())} of {len(pts)} points lie off the bed within {margin:.2f} m of the body priors, "
+            f"at least {MIN_POINTS} are needed: {why}"
         )
     return near
 
@@ -118,12 +127,17 @@ def register_body(
     steps = StagedProgress(progress, {"priors": 1, "icp": 1, "prior_fit": 3, "segmentation": 0.5, "fitting": 4})
     timer = _Timer()
     rng = np.random.default_rng(config.seed)
-    body = body or load_body_model(config.body_model)
+    body = body or load_body_model(config.body_model, **config.body_model_options())
     warnings: list[str] = []
 
     steps("priors")
     with timer("priors"):
-        provider = get_provider(config.priors, capture, config.body_model)
+        provider = get_provider(config.priors, capture, body)
+        if config.mode == "rgb_only" and provider.name == "pointcloud":
+            raise RegistrationError(
+                "mode rgb_only fits the RGB mesh-recovery priors alone, but this capture's priors would come from the "
+                "point cloud (provider 'pointcloud'); send a capture with priors, or use mode full or icp_only"
+            )
         priors = provider.priors(capture)
 
     pts = np.asarray(capture.pointcloud.points, np.float64)
@@ -131,6 +145,7 @@ def register_body(
     icp: dict[str, ICPResult] = {}
     patient = np.ones(len(pts), dtype=bool)
     bed = None
+    rejected: tuple[str, ...] = ()
     if config.mode != "rgb_only":
         steps("icp")
         with timer("support"):
@@ -143,6 +158,7 @@ def register_body(
             near = _check_cloud(capture, priors, config.icp.max_correspondence + 0.1, patient)
             cloud = CloudIndex.build(pts[near], config.icp.normal_neighbours)
             priors, icp = register_priors(priors, cloud, config.icp, rng)
+            priors, rejected = _drop_unplaced_views(priors, icp, config, warnings)
 
     with timer("fusion"):  # after the ICP, so that the joints carry the corrected depths
         joints = fuse_joints(priors, {v.id: v.timestamp for v in capture.views})
@@ -152,6 +168,7 @@ def register_body(
 
     orphans = np.zeros(0, dtype=np.int64)
     params, log = fused.params, fused.log
+    seg = None
     if config.mode != "rgb_only":
         steps("segmentation")
         with timer("segmentation"):
@@ -185,7 +202,39 @@ def register_body(
         residuals=_residuals(posed, pts, labels),
         timings=timer.seconds,
         warnings=warnings,
+        segmentation=seg,
+        rejected_views=rejected,
     )
+
+
+def _drop_unplaced_views(
+    priors: list[ViewPrior], icp: dict[str, ICPResult], config: RegistrationConfig, warnings: list[str]
+) -> tuple[list[ViewPrior], tuple[str, ...]]:
+    """The priors the ICP could place, and the views left out (each with a warning).
+
+    A view is left out when its ICP failed, or when its joints lie far from where the other
+    views put them (the views' consistency, which the fusion relies on): the ICP only slides a
+    prior along its optical axis, so a prior misplaced across it stays misplaced.
+    """
+    joints = np.stack([p.joints for p in priors])  # (P,J,3)
+    deviation = np.linalg.norm(joints - np.median(joints, axis=0), axis=2).mean(axis=1) if len(priors) >= 3 else None
+    keep, rejected = [], []
+    for i, p in enumerate(priors):
+        result = icp.get(p.view) if p.view is not None else None
+        why = None if result is None else result.failure(config.icp)
+        if why is None and deviation is not None and deviation[i] > config.icp.max_view_deviation:
+            why = f"its body lies {deviation[i]:.2f} m from where the other views put it"
+        if why is None:
+            keep.append(p)
+        else:
+            rejected.append(p.view)
+            warnings.append(f"view {p.view} left out: {why}")
+    if not keep:
+        raise RegistrationError(
+            "the depth ICP could place none of the priors on the point cloud "
+            "(check that the camera poses and the point cloud share one world frame, in metres)"
+        )
+    return keep, tuple(rejected)
 
 
 def _fit_cloud(

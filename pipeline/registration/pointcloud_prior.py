@@ -19,7 +19,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from pipeline.body import BodyModel, BodyParams, PosedBody, load_body_model
+from pipeline.body import BodyModel, BodyParams, PosedBody
 from pipeline.body.ik import limb_pose
 from pipeline.capture import POSTURES, Capture
 from pipeline.geometry import normalize
@@ -240,16 +240,14 @@ class PointCloudPriors:
 
     name = "pointcloud"
 
-    def __init__(self, body_model: str = "anny"):
-        self.body_model = body_model
+    def __init__(self, body: BodyModel):
+        self.body = body
 
     def layout(self, capture: Capture) -> PatientLayout:
-        body = load_body_model(self.body_model)
-        return analyse_layout(body, np.asarray(capture.pointcloud.points, np.float64), np.random.default_rng(0), capture.posture_hint)
+        return analyse_layout(self.body, np.asarray(capture.pointcloud.points, np.float64), np.random.default_rng(0), capture.posture_hint)
 
     def priors(self, capture: Capture) -> list[ViewPrior]:
-        body = load_body_model(self.body_model)
         layout = self.layout(capture)
-        params = snap_to_points(body, layout)
-        posed: PosedBody = body.posed(params)
+        params = snap_to_points(self.body, layout)
+        posed: PosedBody = self.body.posed(params)
         return [ViewPrior(None, posed.vertices, posed.faces, posed.part_labels, posed.joints, None, None, SOURCE, params=params)]

@@ -20,7 +20,7 @@ from typing import Protocol
 
 import numpy as np
 
-from pipeline.body import JOINT_NAMES, PART_INDEX, BodyParams
+from pipeline.body import JOINT_NAMES, PART_INDEX, BodyModel, BodyParams
 from pipeline.capture import Capture
 from pipeline.errors import PipgError
 from pipeline.geometry import transform_points
@@ -113,25 +113,28 @@ class CapturePriors:
         return out
 
 
-def _pointcloud_provider(body_model: str) -> PriorProvider:
+def _pointcloud_provider(body: BodyModel) -> PriorProvider:
     from pipeline.registration.pointcloud_prior import PointCloudPriors
 
-    return PointCloudPriors(body_model)
+    return PointCloudPriors(body)
 
 
-#: Provider factories by name; each takes the name of the body model being fitted.
-_PROVIDERS: dict[str, Callable[[str], PriorProvider]] = {"capture": lambda _: CapturePriors(), "pointcloud": _pointcloud_provider}
+#: Provider factories by name; each takes the body model being fitted.
+_PROVIDERS: dict[str, Callable[[BodyModel], PriorProvider]] = {
+    "capture": lambda _: CapturePriors(),
+    "pointcloud": _pointcloud_provider,
+}
 
 
-def register_provider(name: str, factory: Callable[[str], PriorProvider]) -> None:
+def register_provider(name: str, factory: Callable[[BodyModel], PriorProvider]) -> None:
     """Make a prior provider available under ``name`` (e.g. ``"sam3d_body"`` where its service runs).
 
-    ``factory(body_model_name)`` returns the provider.
+    ``factory(body)`` returns the provider; ``body`` is the model the registration fits.
     """
     _PROVIDERS[name] = factory
 
 
-def get_provider(name: str, capture: Capture, body_model: str = "anny") -> PriorProvider:
+def get_provider(name: str, capture: Capture, body: BodyModel) -> PriorProvider:
     """The provider called ``name``; ``auto`` picks ``capture`` when the capture has priors, else ``pointcloud``."""
     if name == "auto":
         name = "capture" if capture.priors else "pointcloud"
@@ -142,4 +145,4 @@ def get_provider(name: str, capture: Capture, body_model: str = "anny") -> Prior
         )
     if name not in _PROVIDERS:
         raise RegistrationError(f"unknown prior provider {name!r}; available: auto, {', '.join(sorted(_PROVIDERS))}")
-    return _PROVIDERS[name](body_model)
+    return _PROVIDERS[name](body)

@@ -10,6 +10,7 @@ atomically and read back by the backend and the console.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -113,7 +114,7 @@ class RegistrationResult:
         tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
         os.chmod(tmp, 0o755)  # mkdtemp makes it private; the result is an ordinary directory
         try:
-            (tmp / "result.json").write_text(json.dumps(self.summary(), indent=1))
+            (tmp / "result.json").write_text(json.dumps(_finite_or_null(self.summary()), indent=1, allow_nan=False))
             self.body.trimesh().export(tmp / "mesh.ply")
             np.savez_compressed(
                 tmp / "labels.npz",
@@ -184,6 +185,17 @@ class RegistrationResult:
             warnings=list(summary.get("warnings", [])),
             simulation=bool(summary.get("simulation", False)),
         )
+
+
+def _finite_or_null(value: Any) -> Any:
+    """``value`` with every NaN or infinity replaced by None: JSON has no such numbers."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_null(v) for v in value]
+    return value
 
 
 def load_result(path: str | os.PathLike[str]) -> RegistrationResult:

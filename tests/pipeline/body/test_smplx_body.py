@@ -137,3 +137,15 @@ def test_cli_reports_missing_smplx_without_traceback(tmp_path):
     r = subprocess.run([sys.executable, "-m", "backend.cli", "body", "--model", "smplx"], capture_output=True, text=True, env=env)
     assert r.returncode == 2
     assert "PIPG_SMPLX_DIR" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_configured_folder_wins_over_the_variable(tmp_path, monkeypatch):
+    from pipeline.body import load_body_model
+    from pipeline.registration import RegistrationConfig
+
+    (tmp_path / "mine").mkdir()
+    write_tiny_smplx(tmp_path / "mine" / "SMPLX_NEUTRAL.npz")
+    monkeypatch.setenv("PIPG_SMPLX_DIR", str(tmp_path / "elsewhere"))
+    config = RegistrationConfig(body_model="smplx", smplx_dir=str(tmp_path / "mine"))
+    body = load_body_model(config.body_model, **config.body_model_options())
+    assert body.name == "smplx" and body.num_vertices == 8 * len(SMPLX_JOINTS)

@@ -2,7 +2,7 @@ import dataclasses
 
 import pytest
 
-from pipeline.registration import RegistrationConfig, register
+from pipeline.registration import RegistrationConfig, register, register_body
 from pipeline.synthetic.generate import preset, synthesize
 
 
@@ -20,6 +20,12 @@ def lateral_case():
 def supine_result(supine_case):
     """The full registration of the small supine capture (shared: it takes seconds)."""
     return register(supine_case.capture)
+
+
+@pytest.fixture(scope="session")
+def body_registrations(supine_case, lateral_case):
+    """The registration stages alone (no guidance) on both captures, with their intermediate outputs."""
+    return {case.config.posture: (case, register_body(case.capture)) for case in (supine_case, lateral_case)}
 
 
 @pytest.fixture(scope="session")

@@ -6,19 +6,25 @@ from pipeline.registration.config import ICPConfig
 from pipeline.registration.icp import CloudIndex, depth_icp, depth_update, huber_weights, icp_objective
 
 
-@pytest.mark.parametrize("seed", range(5))
+@pytest.mark.parametrize("seed", range(8))
 def test_closed_form_update_minimises_the_objective(seed):
-    """δ* equals a brute-force 1-D minimisation of Σ w (e + δc)² + λ(δ − δ0)² over [δmin, δmax]."""
+    """δ* equals a brute-force 1-D minimisation of Σ w (e + δc)² + λ(δ − δ0)² over [δmin, δmax].
+
+    Odd seeds put the unconstrained minimum outside the bounds, so that the clip is compared too.
+    """
     rng = np.random.default_rng(seed)
     n = 200
-    c, e = rng.uniform(-1, 1, n), rng.normal(0, 0.05, n)
+    clipped = seed % 2 == 1
+    c = rng.uniform(0.2, 1.0, n) * rng.choice([-1, 1], n) if not clipped else rng.uniform(0.5, 1.0, n)
+    e = rng.normal(0, 0.05, n) + (0.2 if clipped else 0.0)  # clipped: the data want δ ≈ -0.25
     w = huber_weights(e + 0.02 * c, 0.01)
     lam, delta0 = rng.uniform(0, 5), rng.normal(0, 0.02)
-    dmin, dmax = -0.05, 0.05 if seed % 2 else 0.5
+    dmin, dmax = (-0.05, 0.05) if clipped else (-0.5, 0.5)
     got = depth_update(c, e, w, lam, delta0, dmin, dmax)
     brute = minimize_scalar(lambda d: icp_objective(d, c, e, w, lam, delta0), bounds=(dmin, dmax), method="bounded", options={"xatol": 1e-10})
     assert got == pytest.approx(brute.x, abs=1e-6)
     assert dmin <= got <= dmax
+    assert (got == dmin) == clipped, "odd seeds exercise the clip, even seeds an interior minimum"
 
 
 def test_update_is_clipped():
@@ -62,3 +68,14 @@ def test_icp_only_slides_along_the_axis():
     front = front[front @ axis < -0.2]
     res = depth_icp(front + np.array([0.02, 0.0, 0.0]), axis, cloud, ICPConfig(prior_weight=0.0))
     assert abs(res.delta) < 0.005
+
+
+def test_a_view_without_matches_or_at_the_limit_is_flagged():
+    from pipeline.registration.icp import ICPResult
+
+    config = ICPConfig()
+    lost = ICPResult(0.0, 1, False, 3, float("nan"), float("nan"))
+    assert "only 3 depth points" in lost.failure(config)
+    assert lost.to_json()["rms_before_m"] is None and lost.to_json()["rms_after_m"] is None, "JSON has no NaN"
+    assert "ran into the limit" in ICPResult(config.delta_max, 5, True, 500, 0.05, 0.04).failure(config)
+    assert ICPResult(-0.06, 7, True, 500, 0.03, 0.01).failure(config) is None

@@ -1,4 +1,5 @@
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -8,14 +9,24 @@ from pipeline.registration import RegistrationConfig, RegistrationError, load_re
 from pipeline.registration.evaluation import torso_surface_distance
 
 
-def test_fit_improves_a_lot_on_its_initialisation(supine_case, supine_result):
+@pytest.mark.parametrize("posture", ["supine", "left_lateral"])
+def test_fit_improves_a_lot_on_its_initialisation(body_registrations, posture):
+    case, reg = body_registrations[posture]
+    gt = case.scene.body
+    # The cloud fit starts from the fused prior: the body fitted to the ICP-corrected priors.
+    before = torso_surface_distance(reg.prior_fit.body, gt)
+    after = torso_surface_distance(reg.body, gt)
+    assert after < 0.6 * before, f"{after * 1000:.1f} mm after vs {before * 1000:.1f} mm before"
+    assert after < 0.012
+
+
+def test_ablation_ordering_full_icp_only_rgb_only(supine_case, supine_result):
     gt = supine_case.scene.body
-    # The initialisation: the body fitted to the raw (biased) priors alone.
-    init = register(supine_case.capture, RegistrationConfig(mode="rgb_only"))
-    before = torso_surface_distance(init.body, gt)
-    after = torso_surface_distance(supine_result.body, gt)
-    assert after < 0.5 * before, f"{after * 1000:.1f} mm after vs {before * 1000:.1f} mm before"
-    assert after < 0.015
+    errors = {"full": torso_surface_distance(supine_result.body, gt)}
+    for mode in ("icp_only", "rgb_only"):
+        errors[mode] = torso_surface_distance(register(supine_case.capture, RegistrationConfig(mode=mode)).body, gt)
+    assert errors["full"] < errors["icp_only"] < errors["rgb_only"], errors
+    assert errors["rgb_only"] > 0.02, "the simulated priors alone are centimetres off, as the paper's RGB-only row"
 
 
 def test_result_has_targets_skeleton_and_timings(supine_result):
@@ -75,6 +86,34 @@ def test_a_point_cloud_far_from_the_priors_is_refused(supine_case):
     far = supine_case.capture.pointcloud.points + np.array([5.0, 0.0, 0.0], np.float32)
     with pytest.raises(RegistrationError, match="do not overlap"):
         register(_with_points(supine_case, far))
+
+
+def test_a_sparse_point_cloud_is_called_sparse(supine_case):
+    rng = np.random.default_rng(0)
+    points = supine_case.capture.pointcloud.points
+    with pytest.raises(RegistrationError, match="too sparse on the patient"):
+        register(_with_points(supine_case, points[rng.choice(len(points), 1500, replace=False)]))
+
+
+def test_a_view_the_icp_cannot_place_is_left_out(supine_case, tmp_path):
+    moved = supine_case.capture.priors[3]
+    shift = np.array([1.5, 0.0, 0.0], np.float32)  # across the optical axis: no depth offset can undo it
+    moved = dataclasses.replace(moved, vertices=moved.vertices + shift, joints=moved.joints + shift)
+    priors = supine_case.capture.priors[:3] + (moved,) + supine_case.capture.priors[4:]
+    result = register(dataclasses.replace(supine_case.capture, priors=priors))
+    assert any(w.startswith(f"view {moved.view} left out") for w in result.warnings), result.warnings
+    assert result.icp[moved.view]["used"] is False
+    assert all(v["used"] for k, v in result.icp.items() if k != moved.view)
+    assert torso_surface_distance(result.body, supine_case.scene.body) < 0.012, "the other seven views carry the fit"
+    path = result.save(tmp_path / "res")
+    doc = json.loads((path / "result.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in result.json"))
+    assert doc["icp"][moved.view]["used"] is False
+
+
+def test_rgb_only_needs_rgb_priors(supine_case):
+    bare = dataclasses.replace(supine_case.capture, priors=())
+    with pytest.raises(RegistrationError, match="rgb_only fits the RGB mesh-recovery priors alone"):
+        register(bare, RegistrationConfig(mode="rgb_only"))
 
 
 def test_no_priors_and_no_patient_on_a_bed_is_refused(supine_case):

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import trimesh
 
 from pipeline.body import PART_INDEX
@@ -40,14 +41,23 @@ def test_orphans_are_the_unclaimed_vertices_of_each_part():
     assert list(find_orphans(verts, vlab, pts, plab, radius=0.02)) == [1, 2]
 
 
-def test_segmentation_agrees_with_ground_truth_on_the_torso(supine_case, supine_result):
-    for case, labels in ((supine_case, supine_result.point_labels),):
-        gt = case.point_labels
-        torso = np.isin(gt, [PART_INDEX["upper_torso"], PART_INDEX["lower_torso"]])
-        assert np.mean(labels[torso] == gt[torso]) >= 0.90
-        torso_labelled = np.isin(labels, [PART_INDEX["upper_torso"], PART_INDEX["lower_torso"]])
-        _, dist, _ = trimesh.proximity.closest_point(case.scene.body.trimesh(), case.capture.pointcloud.points[torso_labelled])
-        assert np.mean(dist < 0.02) > 0.95, "what is labelled torso lies on the patient"
-        # Nothing on the mattress or the floor is labelled (the pillow beside the head may be).
-        mattress_top = case.config.bed.mattress_top
-        assert np.all(case.capture.pointcloud.points[labels >= 0][:, 2] > mattress_top)
+def _torso_agreement(case, labels):
+    gt = case.point_labels
+    torso = np.isin(gt, [PART_INDEX["upper_torso"], PART_INDEX["lower_torso"]])
+    return float(np.mean(labels[torso] == gt[torso]))
+
+
+@pytest.mark.parametrize("posture", ["supine", "left_lateral"])
+def test_segmentation_agrees_with_ground_truth_on_the_torso(body_registrations, posture):
+    case, reg = body_registrations[posture]
+    # The prior vote (segmentation stage) and the labels the result keeps: voted again from the body
+    # fitted after the torso stage, which lies closer to the cloud than any prior.
+    first_pass, final = _torso_agreement(case, reg.segmentation.labels), _torso_agreement(case, reg.point_labels)
+    assert first_pass >= 0.85 and final >= 0.90 and final > first_pass, (first_pass, final)
+    labels = reg.point_labels
+    torso_labelled = np.isin(labels, [PART_INDEX["upper_torso"], PART_INDEX["lower_torso"]])
+    _, dist, _ = trimesh.proximity.closest_point(case.scene.body.trimesh(), case.capture.pointcloud.points[torso_labelled])
+    assert np.mean(dist < 0.02) > 0.95, "what is labelled torso lies on the patient"
+    # Nothing on the mattress or the floor is labelled (the pillow beside the head may be).
+    mattress_top = case.config.bed.mattress_top
+    assert np.all(case.capture.pointcloud.points[labels >= 0][:, 2] > mattress_top)
