@@ -155,8 +155,11 @@ class Approvals:
 
     # ------------------------------------------------------------------ decisions
 
-    def approve(self, session_id: str, plane: str, actor: str, pose=None, registration_id: str | None = None) -> Decision:
+    def approve(self, session_id: str, plane: str, actor: str, pose=None, registration_id: str | None = None,
+                client: str | None = None) -> Decision:  # fmt: skip
         """Approve ``plane``'s target of the registration (default: the latest), optionally with ``pose``.
+
+        ``client`` (the ``X-PIPG-Client`` name, if any) goes into the audit entry.
 
         Raises:
             ApprovalError: 404 (no registration or plane), 422 (``pose`` not rigid, or too far
@@ -177,7 +180,7 @@ class Approvals:
                     "(register again if the proposal is that far off)",
                     422,
                 )
-        outcome = self.storage.approve_target(reg.id, plane, actor, pose)
+        outcome = self.storage.approve_target(reg.id, plane, actor, pose, client=client)
         sent = 0
         if outcome.created:
             if outcome.superseded is not None:
@@ -186,7 +189,7 @@ class Approvals:
         return Decision(outcome, sent)
 
     def reject(self, session_id: str, plane: str, actor: str, reason: str | None = None,
-               registration_id: str | None = None) -> Decision:  # fmt: skip
+               registration_id: str | None = None, client: str | None = None) -> Decision:  # fmt: skip
         """Reject ``plane``'s target; an approval of it is withdrawn from the headset.
 
         Raises:
@@ -194,7 +197,7 @@ class Approvals:
         """
         reg = self._require_registration(session_id, registration_id)
         self._target(reg, plane)
-        outcome = self.storage.reject_target(reg.id, plane, actor, reason)
+        outcome = self.storage.reject_target(reg.id, plane, actor, reason, client=client)
         sent = self._send_withdrawal(outcome.withdrawn) if outcome.withdrawn is not None else 0
         return Decision(outcome, sent)
 

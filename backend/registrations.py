@@ -180,11 +180,13 @@ class Registrations:
             pass
 
     def start(self, session_id: str, capture_id: str | None = None,
-              options: RegistrationOptions = RegistrationOptions()) -> JobRecord:  # fmt: skip
+              options: RegistrationOptions = RegistrationOptions(), *,
+              requested_by: str | None = None, client: str | None = None) -> JobRecord:  # fmt: skip
         """Queue a registration of ``capture_id`` (default: the session's latest capture).
 
         The job's params are ``{"capture_id", "mode", "priors", "preset"}``; its result
-        ``{"registration_id", "targets"}`` (the number of proposed targets).
+        ``{"registration_id", "targets"}`` (the number of proposed targets). ``requested_by``
+        (a role) and ``client`` (``X-PIPG-Client``) go into the ``registration_stored`` audit entry.
 
         Raises:
             RegistrationRequestError: no such capture in this session (404) or none uploaded (409).
@@ -215,7 +217,8 @@ class Registrations:
                 result.save(staged)
                 targets = _targets(staged)
                 rec = storage.store_registration(session_id, capture.id, getattr(progress, "job_id", None), staged,
-                                                 summary_of(staged), targets)  # fmt: skip
+                                                 summary_of(staged), targets, requested_by=requested_by,
+                                                 client=client)  # fmt: skip
             finally:
                 if staged.exists():
                     shutil.rmtree(staged, ignore_errors=True)

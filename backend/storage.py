@@ -632,7 +632,8 @@ class Storage:
     # ------------------------------------------------------------------ registrations and targets
 
     def store_registration(self, session_id: str, capture_id: str, job_id: str | None, staged_dir: Path,
-                           summary: Mapping[str, Any], targets: Sequence[Mapping[str, Any]]) -> RegistrationRecord:  # fmt: skip
+                           summary: Mapping[str, Any], targets: Sequence[Mapping[str, Any]], *,
+                           requested_by: str | None = None, client: str | None = None) -> RegistrationRecord:  # fmt: skip
         """Move a staged result directory into the session and insert the registration and
         its proposed targets in one transaction.
 
@@ -641,6 +642,7 @@ class Storage:
             summary: A small JSON summary for listings (posture, timings...).
             targets: Entries of targets.json: each with ``plane`` and ``T_world_probe`` (4x4);
                 the other keys are kept as the target's details.
+            requested_by, client: Who asked for the registration (role, ``X-PIPG-Client``), for the audit log.
         """
         rid = new_id()
         dest = self.session_dir(session_id) / "registrations" / rid
@@ -657,7 +659,8 @@ class Storage:
             )
             db.executemany("INSERT INTO targets VALUES (?,?,?,?,?,?)", rows)
             self._audit_in(db, session_id, "system", "registration_stored", registration_id=rid,
-                           details={"capture_id": capture_id, "job_id": job_id, "targets": len(rows)}, now=now)  # fmt: skip
+                           details={"capture_id": capture_id, "job_id": job_id, "targets": len(rows),
+                                    "requested_by": requested_by, "client": client}, now=now)  # fmt: skip
         rec = self.get_registration(rid)
         assert rec is not None
         return rec
@@ -699,7 +702,7 @@ class Storage:
         return _approval(r) if r else None
 
     def approve_target(self, registration_id: str, plane: str, actor: str,
-                       T_world_probe: Any | None = None) -> ApproveOutcome:  # fmt: skip
+                       T_world_probe: Any | None = None, client: str | None = None) -> ApproveOutcome:  # fmt: skip
         """Approve a plane's target, idempotently, and audit it.
 
         A session has at most one active approval per plane, so that the headset never
@@ -710,6 +713,7 @@ class Storage:
         Args:
             T_world_probe: Optional adjusted (4,4) pose; None approves the proposed pose.
                 The caller validates that it is rigid.
+            client: The deciding program (``X-PIPG-Client``), recorded in the audit entry.
 
         Returns:
             The outcome: approving again with the same pose returns the active approval
@@ -745,7 +749,8 @@ class Storage:
                            details={"approval_id": aid, "adjusted": adjusted, "T_world_probe": pose,
                                     "proposed_T_world_probe": target.T_world_probe,
                                     "supersedes": active.id if active else None,
-                                    "supersedes_registration_id": active.registration_id if active else None},
+                                    "supersedes_registration_id": active.registration_id if active else None,
+                                    "client": client},
                            now=now)  # fmt: skip
             approval = _approval(db.execute("SELECT * FROM approvals WHERE id=?", (aid,)).fetchone())
             superseded = None
@@ -753,7 +758,8 @@ class Storage:
                 superseded = _approval(db.execute("SELECT * FROM approvals WHERE id=?", (active.id,)).fetchone())
             return ApproveOutcome(approval, True, superseded)
 
-    def reject_target(self, registration_id: str, plane: str, actor: str, reason: str | None = None) -> RejectOutcome:
+    def reject_target(self, registration_id: str, plane: str, actor: str, reason: str | None = None,
+                      client: str | None = None) -> RejectOutcome:  # fmt: skip
         """Reject a plane's target, withdrawing its active approval if there is one; idempotent and audited.
 
         Raises:
@@ -773,7 +779,8 @@ class Storage:
                        (now, registration_id, plane))  # fmt: skip
             self._audit_in(db, session_id, actor, "reject", plane=plane, registration_id=registration_id,
                            details={"reason": reason, "T_world_probe": json.loads(t["T_world_probe"]),
-                                    "withdrawn_approval_id": active.id if active else None}, now=now)  # fmt: skip
+                                    "withdrawn_approval_id": active.id if active else None, "client": client},
+                           now=now)  # fmt: skip
             target = _target(db.execute("SELECT * FROM targets WHERE registration_id=? AND plane=?",
                                         (registration_id, plane)).fetchone())  # fmt: skip
             withdrawn = None

@@ -28,6 +28,9 @@ from console.state import (
 #: The files of a registration result (docs/conventions.md, "Registration result").
 RESULT_FILES = ("result.json", "mesh.ply", "labels.npz", "skeleton.json", "targets.json")
 
+#: Sent as ``X-PIPG-Client``: the audit log then says the decision came from the 3D console.
+CLIENT_NAME = "viser-console"
+
 
 class BackendError(ConsoleError):
     """The service refused a request: ``status`` is the HTTP status, ``detail`` its reason."""
@@ -56,12 +59,15 @@ class BackendClient:
         session_id: The session.
         token: The session's expert token.
         timeout: Seconds per request (downloads and the event stream get longer).
+        client_name: The ``X-PIPG-Client`` header of every request (the audit log records it).
     """
 
-    def __init__(self, base_url: str, session_id: str, token: str, timeout: float = 10.0):
+    def __init__(self, base_url: str, session_id: str, token: str, timeout: float = 10.0,
+                 client_name: str = CLIENT_NAME):  # fmt: skip
         self.base_url = base_url.rstrip("/")
         self.session_id = session_id
-        self._http = httpx.Client(base_url=self.base_url, headers={"Authorization": f"Bearer {token}"}, timeout=timeout)
+        headers = {"Authorization": f"Bearer {token}", "X-PIPG-Client": client_name}
+        self._http = httpx.Client(base_url=self.base_url, headers=headers, timeout=timeout)
         self._token = token
 
     def close(self) -> None:

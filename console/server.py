@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import ipaddress
 import logging
 import shutil
 import tempfile
@@ -35,6 +36,24 @@ from pipeline.registration import load_result
 log = logging.getLogger(__name__)
 
 CaptureLoader = Callable[[str], Capture]
+
+
+def exposure_warning(host: str, port: int) -> str | None:
+    """The warning for a console listening on ``host`` beyond this machine, or None for loopback.
+
+    viser asks for no token: whoever reaches its port acts with the session's expert token
+    (approves and rejects targets that the headset then shows).
+    """
+    if host == "localhost":
+        return None
+    try:
+        if ipaddress.ip_address(host).is_loopback:
+            return None
+    except ValueError:  # a host name: it may resolve to any interface
+        pass
+    return (f"the 3D console listens on {host}:{port} and needs no token: anyone who can reach that port can "
+            "approve and reject targets as the session's expert; listen on 127.0.0.1 (the default) or firewall "
+            "the port")  # fmt: skip
 
 
 class ConsoleServer:
@@ -90,6 +109,8 @@ class ConsoleServer:
         self.scene = SessionScene(self.viser.scene)
         self.gui = SessionGui(self.viser, self.scene, self)
         self.viser.on_client_connect(self._on_client)
+        if (warning := exposure_warning(self.host, self.port)) is not None:
+            log.warning("%s", warning)
         self.refresh_safely()
         self._poller = threading.Thread(target=self._poll, name="pipg-console-poll", daemon=True)
         self._poller.start()

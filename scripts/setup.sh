@@ -43,13 +43,20 @@ if [[ ! -f "$stamp" || pyproject.toml -nt "$stamp" ]]; then
     touch "$stamp"
 fi
 
-if [[ $want_tests == 1 && ! -x /usr/bin/chromium ]]; then
-    if [[ $(id -u) == 0 ]] && command -v apt-get >/dev/null; then
-        echo "setup: installing Debian's chromium for the browser tests"
-        DEBIAN_FRONTEND=noninteractive apt-get update -qq
-        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
-    else
-        echo "setup: the browser tests need /usr/bin/chromium (Debian: sudo apt-get install chromium); they will be skipped." >&2
+# The browser test needs Chromium, and `ip` (iproute2) for its network namespace.
+if [[ $want_tests == 1 ]]; then
+    missing=()
+    [[ -x /usr/bin/chromium ]] || missing+=(chromium)
+    command -v ip >/dev/null || missing+=(iproute2)
+    if [[ ${#missing[@]} -gt 0 ]]; then
+        if [[ $(id -u) == 0 ]] && command -v apt-get >/dev/null; then
+            echo "setup: installing Debian's ${missing[*]} for the browser tests"
+            DEBIAN_FRONTEND=noninteractive apt-get update -qq
+            DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null
+        else
+            echo "setup: the browser tests need ${missing[*]} (Debian: sudo apt-get install ${missing[*]}); they will be" \
+                 "skipped, or fail where PIPG_REQUIRE_BROWSER=1." >&2
+        fi
     fi
 fi
 

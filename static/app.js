@@ -78,7 +78,12 @@ function toast(text, error = false) {
 async function api(path, options = {}) {
   const r = await fetch(path, {
     ...options,
-    headers: { Authorization: `Bearer ${cfg.token}`, "Content-Type": "application/json", ...(options.headers || {}) },
+    headers: {
+      Authorization: `Bearer ${cfg.token}`,
+      "X-PIPG-Client": "expert-page", // named in the audit log (docs/protocol.md)
+      "Content-Type": "application/json",
+      ...(options.headers || {}),
+    },
   });
   const text = await r.text();
   let body = null;
@@ -266,7 +271,8 @@ function renderAudit(entries) {
     if (e.action === "reject" && d.reason) extra = `: ${d.reason}`;
     const what = ACTIONS[e.action] || e.action.replace(/_/g, " ");
     const plane = e.plane ? `<b>${escapeHtml(e.plane)}</b> ` : "";
-    return `<li data-action="${escapeHtml(e.action)}"><time>${t}</time><span>${plane}${escapeHtml(what + extra)} <span class="who">· ${escapeHtml(e.actor)}</span></span></li>`;
+    const who = d.client ? `${e.actor} (${d.client})` : e.actor;
+    return `<li data-action="${escapeHtml(e.action)}"><time>${t}</time><span>${plane}${escapeHtml(what + extra)} <span class="who">· ${escapeHtml(who)}</span></span></li>`;
   });
   $("audit").innerHTML = items.join("") || '<li class="muted">Nothing yet.</li>';
 }

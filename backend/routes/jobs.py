@@ -9,7 +9,7 @@ from fastapi import APIRouter, Body, Depends, HTTPException
 from fastapi.responses import StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
-from backend.auth import Principal, require_role
+from backend.auth import Principal, client_name, require_role
 from backend.context import AppContext, get_context
 from backend.jobs import JobNotFound
 from backend.registrations import RegistrationOptions, RegistrationRequestError, RegistrationUnavailable
@@ -46,13 +46,13 @@ def _job(ctx: AppContext, job_id: str) -> JobInfo:
 )
 async def start_registration(
     session_id: str, body: RegistrationRequest | None = Body(None), who: Principal = Depends(require_role("any")),
-    ctx: AppContext = Depends(get_context),
+    client: str | None = Depends(client_name), ctx: AppContext = Depends(get_context),
 ) -> JobInfo:  # fmt: skip
     body = body or RegistrationRequest()
     options = RegistrationOptions(mode=body.mode, priors=body.priors, preset=body.preset)
     try:
         await run_in_threadpool(ctx.registrations.resolve)  # the pipeline's import must not block the loop
-        rec = ctx.registrations.start(session_id, body.capture_id, options)
+        rec = ctx.registrations.start(session_id, body.capture_id, options, requested_by=who.role, client=client)
     except RegistrationRequestError as e:
         raise HTTPException(e.status, str(e)) from None
     except RegistrationUnavailable as e:

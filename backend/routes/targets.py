@@ -6,7 +6,7 @@ from fastapi import APIRouter, Body, Depends, HTTPException, Query
 from fastapi.responses import FileResponse
 
 from backend.approvals import ApprovalError, TargetState
-from backend.auth import Principal, require_role
+from backend.auth import Principal, client_name, require_role
 from backend.context import AppContext, get_context
 from backend.registrations import RESULT_FILES
 from backend.routes import AUTH_ERRORS
@@ -108,11 +108,12 @@ async def approve_target(
     plane: str,
     body: ApproveRequest | None = Body(None),
     who: Principal = Depends(require_role("expert")),
+    client: str | None = Depends(client_name),
     ctx: AppContext = Depends(get_context),
 ) -> ApproveResult:
     body = body or ApproveRequest()
     try:
-        d = ctx.approvals.approve(session_id, plane, who.role, body.T_world_probe, body.registration_id)
+        d = ctx.approvals.approve(session_id, plane, who.role, body.T_world_probe, body.registration_id, client=client)
     except ApprovalError as e:
         raise _http(e) from None
     out = d.outcome
@@ -140,11 +141,12 @@ async def reject_target(
     plane: str,
     body: RejectRequest | None = Body(None),
     who: Principal = Depends(require_role("expert")),
+    client: str | None = Depends(client_name),
     ctx: AppContext = Depends(get_context),
 ) -> RejectResult:
     body = body or RejectRequest()
     try:
-        d = ctx.approvals.reject(session_id, plane, who.role, body.reason, body.registration_id)
+        d = ctx.approvals.reject(session_id, plane, who.role, body.reason, body.registration_id, client=client)
     except ApprovalError as e:
         raise _http(e) from None
     out = d.outcome

@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import logging
 
+from aiortc.codecs import CODECS
 from aiortc.contrib.media import MediaRelay
 from aiortc.mediastreams import MediaStreamTrack
+from aiortc.rtcpeerconnection import find_common_codecs
 from aiortc.sdp import SessionDescription
 
 from backend.webrtc.channel import CHANNEL_LABEL, HeadsetChannel, MessageHandler
@@ -32,13 +34,22 @@ def check_headset_offer(parsed: SessionDescription) -> None:
     """Refuse offers the backend cannot serve, with a reason for the client developer.
 
     Raises:
-        OfferError: audio, more than two video tracks, or no ``pipg`` data channel section.
+        OfferError: audio, more than two video tracks, a video track in no codec the
+            backend decodes, or no ``pipg`` data channel section.
     """
     kinds = [m.kind for m in parsed.media]
     if "audio" in kinds:
         raise OfferError("the headset offer must not contain audio; send only the two video tracks and the data channel")
     if kinds.count("video") > len(TRACK_ROLES):
         raise OfferError(f"the headset offer has {kinds.count('video')} video tracks; expected at most {len(TRACK_ROLES)} (fpv, ultrasound)")
+    for i, m in enumerate(m for m in parsed.media if m.kind == "video"):
+        rejected = m.port == 0 and not m.bundle_only  # refused by the client itself
+        # aiortc would answer an m-line without a common codec rejected: a silent "tracks": [].
+        if not rejected and not find_common_codecs(CODECS["video"], m.rtp.codecs):
+            names = {c.mimeType.split("/")[-1] for c in m.rtp.codecs} - {"rtx", "red", "ulpfec"}
+            offered = ", ".join(sorted(names)) or "none"
+            raise OfferError(f"no supported video codec in the offer; offer VP8 or H.264 (packetization-mode 1) "
+                             f"(video track {i} offers: {offered})")  # fmt: skip
     if "application" not in kinds:
         raise OfferError(f"the headset offer has no data channel: create the {CHANNEL_LABEL!r} data channel before the offer")
 

@@ -15,7 +15,7 @@ from collections import defaultdict
 
 from backend.webrtc.channel import MessageHandler
 from backend.webrtc.expert import ExpertViewer, VideoUnavailable
-from backend.webrtc.headset import HeadsetLink
+from backend.webrtc.headset import HeadsetLink, check_headset_offer
 from backend.webrtc.peer import Peer, WebRTCOptions, parse_offer
 
 log = logging.getLogger(__name__)
@@ -52,6 +52,7 @@ class PeerHub:
         if self._closing:
             raise RuntimeError("the service is shutting down")
         offer, parsed = parse_offer(sdp, type_)
+        check_headset_offer(parsed)  # before replacing a working link with one that cannot work
         async with self._locks[session_id]:
             old = self._headsets.pop(session_id, None)
             if old is not None:

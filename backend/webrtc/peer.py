@@ -58,7 +58,8 @@ def parse_offer(sdp: str, type_: str) -> tuple[RTCSessionDescription, SessionDes
         The aiortc description and its parsed form (media sections in m-line order).
 
     Raises:
-        OfferError: not an offer, or unparseable SDP.
+        OfferError: not an offer, unparseable SDP, a section without DTLS setup or
+            fingerprint, or no ICE candidates.
     """
     if type_ != "offer":
         raise OfferError(f"expected an SDP offer (type 'offer'), got type {type_!r}")
@@ -68,6 +69,16 @@ def parse_offer(sdp: str, type_: str) -> tuple[RTCSessionDescription, SessionDes
         raise OfferError(f"the SDP offer cannot be parsed ({type(e).__name__}: {e})") from None
     if not parsed.media:
         raise OfferError("the SDP offer has no media sections")
+    for i, m in enumerate(parsed.media):
+        if m.kind in ("audio", "video") and m.port == 0 and not m.bundle_only:
+            continue  # a rejected m-line needs no transport attributes
+        # aiortc drops a section's DTLS parameters when it has no a=setup (and then fails obscurely).
+        if m.dtls is None:
+            raise OfferError(f"media section {i} ({m.kind}) has no 'a=setup' attribute; an offer must say "
+                             "'a=setup:actpass' (or active/passive) for DTLS")  # fmt: skip
+        if not m.dtls.fingerprints:
+            raise OfferError(f"media section {i} ({m.kind}) has no DTLS fingerprint ('a=fingerprint:sha-256 ...'); "
+                             "the media must be encrypted with DTLS-SRTP")  # fmt: skip
     if not any(m.ice_candidates for m in parsed.media):
         raise OfferError(
             "the SDP offer carries no ICE candidates: wait until ICE gathering is complete before sending it "

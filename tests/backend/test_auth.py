@@ -1,9 +1,12 @@
+import argparse
 import hashlib
+import re
 
 import httpx
 import pytest
 
 from backend.auth import new_token, token_digest
+from backend.commands import headset_sim
 from tests.backend.support import LiveServer, bearer
 
 
@@ -11,6 +14,22 @@ def test_tokens_are_random_and_hashed_with_sha256():
     a, b = new_token(), new_token()
     assert a != b and len(a) >= 43
     assert token_digest(a) == hashlib.sha256(a.encode()).hexdigest()
+
+
+def test_tokens_never_look_like_command_line_options():
+    # token_urlsafe alone starts with "-" once in 64 tokens: 2000 draws would all but surely show one.
+    tokens = [new_token() for _ in range(2000)]
+    assert not [t for t in tokens if t.startswith("-")]
+    assert all(re.fullmatch(r"pipg_[A-Za-z0-9_-]{43}", t) for t in tokens)
+    p = argparse.ArgumentParser()
+    headset_sim.register(p.add_subparsers())
+    for token in ["-" + tokens[0][1:], *tokens[:50]]:
+        if token.startswith("-"):  # what a bare token_urlsafe could give: argparse takes it for an option
+            with pytest.raises(SystemExit):
+                p.parse_args(["headset-sim", "--session", "s1", "--token", token])
+            assert p.parse_args(["headset-sim", "--session", "s1", f"--token={token}"]).token == token
+        else:
+            assert p.parse_args(["headset-sim", "--session", "s1", "--token", token]).token == token
 
 
 def _two_sessions(url):
@@ -54,6 +73,20 @@ def test_roles_and_sessions_are_enforced(server):
 
     r = httpx.get(url, headers=bearer(other["expert_token"]))
     assert r.status_code == 403 and "another session" in r.json()["detail"]
+    for token in (s["headset_token"], other["expert_token"]):  # a valid token may learn that a session does not exist
+        r = httpx.get(f"{server.url}/api/sessions/no-such-id/targets", headers=bearer(token))
+        assert r.status_code == 404 and r.json()["detail"] == "no such session no-such-id", r.text
+    r = httpx.get(f"{server.url}/api/sessions/no-such-id", headers=bearer(new_token()))
+    assert r.status_code == 401, "an unknown token learns nothing"
+    for header, detail in [("Basic dXNlcjpwYXNz", "expected 'Authorization: Bearer <token>', not the 'Basic' scheme"),
+                           (s["expert_token"], "expected 'Authorization: Bearer <token>'"),
+                           ("Bearer", "the bearer token is empty")]:  # fmt: skip
+        for path in ("", "/audit"):
+            r = httpx.get(url + path, headers={"Authorization": header})
+            assert r.status_code == 401 and detail in r.json()["detail"], (header, path, r.text)
+    job = server.ctx.jobs.submit(s["id"], "noop", lambda progress: None)
+    r = httpx.get(f"{server.url}/api/jobs/{job.id}", headers={"Authorization": "Basic dXNlcjpwYXNz"})
+    assert r.status_code == 401 and "not the 'Basic' scheme" in r.json()["detail"]
 
     r = httpx.post(f"{url}/captures", content=b"x", headers={**bearer(s["expert_token"]), "content-type": "application/zip"})
     assert r.status_code == 403 and "needs the headset token" in r.json()["detail"]

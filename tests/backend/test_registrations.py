@@ -164,3 +164,26 @@ def test_registration_request_errors(settings, tmp_path, rng):
         assert r.status_code == 422
     finally:
         srv.stop()
+
+
+def test_the_audit_log_names_the_client_of_each_decision(settings, tmp_path, rng):
+    srv = _serve(settings, centroid_register)
+    try:
+        s, _ = _session_with_capture(srv.url, tmp_path, rng)
+        url = f"{srv.url}/api/sessions/{s['id']}"
+        console = {**bearer(s["expert_token"]), "X-PIPG-Client": "viser-console"}
+        r = httpx.post(f"{url}/registrations", headers=console)
+        assert _finished(srv.url, r.json()["job_id"], s["expert_token"])["state"] == "done"
+        assert httpx.post(f"{url}/targets/plax/approve", headers={**bearer(s["expert_token"]), "X-PIPG-Client": "expert-page"}).status_code == 200
+        assert httpx.post(f"{url}/targets/plax/reject", headers=console, json={"reason": "rib shadow"}).status_code == 200
+        assert httpx.post(f"{url}/targets/plax/approve", headers=bearer(s["expert_token"])).status_code == 200
+        r = httpx.post(f"{url}/targets/plax/approve", headers={**bearer(s["expert_token"]), "X-PIPG-Client": "-x;rm"})
+        assert r.status_code == 400 and "X-PIPG-Client must be 1 to 64 characters" in r.json()["detail"], r.text
+        audit = httpx.get(f"{url}/audit", headers=bearer(s["expert_token"])).json()["entries"]
+        decisions = [(e["action"], e["actor"], e["details"].get("client")) for e in audit
+                     if e["action"] in ("registration_stored", "approve", "reject")]  # fmt: skip
+        assert decisions == [("registration_stored", "system", "viser-console"), ("approve", "expert", "expert-page"),
+                             ("reject", "expert", "viser-console"), ("approve", "expert", None)]  # fmt: skip
+        assert next(e for e in audit if e["action"] == "registration_stored")["details"]["requested_by"] == "expert"
+    finally:
+        srv.stop()

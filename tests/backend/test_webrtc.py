@@ -206,10 +206,15 @@ async def test_track_roles_from_hello(server, session):
         await headset.close()
 
 
-def _offer_from(headset_sdp: str, drop_candidates=False) -> str:
+def _offer_from(headset_sdp: str, drop_candidates=False, drop: tuple[str, ...] = (), codec: str | None = None) -> str:
+    """``headset_sdp`` edited: without candidates, without lines starting with ``drop``, or with every
+    video format renamed to ``codec`` (e.g. H265: a codec the backend does not decode)."""
+    if codec is not None:
+        headset_sdp = headset_sdp.replace("VP8/90000", f"{codec}/90000").replace("H264/90000", f"{codec}/90000")
     lines = headset_sdp.splitlines()
     if drop_candidates:
-        lines = [ln for ln in lines if not ln.startswith("a=candidate")]
+        drop = (*drop, "a=candidate")
+    lines = [ln for ln in lines if not (drop and ln.startswith(drop))]
     return "\r\n".join(lines) + "\r\n"
 
 
@@ -241,6 +246,11 @@ async def test_unusable_offers_are_refused_with_reasons(server, session):
             ({"sdp": await offer(audio=True), "type": "offer"}, "must not contain audio"),
             ({"sdp": await offer(channel=False), "type": "offer"}, "no data channel"),
             ({"sdp": _offer_from(await offer(), drop_candidates=True), "type": "offer"}, "no ICE candidates"),
+            ({"sdp": _offer_from(await offer(), codec="H265"), "type": "offer"},
+             "no supported video codec in the offer; offer VP8 or H.264"),
+            ({"sdp": _offer_from(await offer(), drop=("a=setup",)), "type": "offer"},
+             "media section 0 (video) has no 'a=setup' attribute"),
+            ({"sdp": _offer_from(await offer(), drop=("a=fingerprint",)), "type": "offer"}, "has no DTLS fingerprint"),
             ({"sdp": "v=0 garbage", "type": "offer"}, "cannot be parsed"),
             ({"sdp": await offer(), "type": "answer"}, "expected an SDP offer"),
         ]
@@ -302,6 +312,21 @@ async def test_a_new_headset_offer_replaces_the_link(server, session):
     finally:
         await first.close()
         await second.close()
+
+
+async def test_an_unusable_offer_leaves_the_working_link_alone(server, session):
+    headset = _headset(server, session)
+    await headset.connect()
+    link = server.ctx.hub.headset(session["id"])
+    try:
+        sdp = _offer_from(headset.pc.localDescription.sdp, codec="H265")
+        async with httpx.AsyncClient() as c:
+            r = await c.post(f"{server.url}/api/sessions/{session['id']}/webrtc/headset", json={"sdp": sdp, "type": "offer"},
+                             headers=bearer(session["headset_token"]))  # fmt: skip
+        assert r.status_code == 400 and "(video track 0 offers: H265)" in r.json()["detail"], r.text
+        assert server.ctx.hub.headset(session["id"]) is link and not link.closed, "the refused offer replaced nothing"
+    finally:
+        await headset.close()
 
 
 async def test_ack_timeout_and_closed_channel(server, session):

@@ -4,6 +4,9 @@ The flow (browser_flow.py) runs with the demo inside a network namespace whose o
 interface is ``lo``: there Chromium and the service's aiortc peer connect over
 127.0.0.1, and no test traffic leaves the machine. The screenshot is saved to
 ``artifacts/console-screenshot.png``.
+
+Without Chromium, playwright or network namespaces the test is skipped, unless
+``PIPG_REQUIRE_BROWSER=1`` (CI, .ci/run): then it fails with the reason.
 """
 
 from __future__ import annotations
@@ -39,16 +42,21 @@ MISSING = (
     if not os.access(CHROMIUM, os.X_OK)
     else "the playwright package is missing (pip install -e '.[test]')"
     if importlib.util.find_spec("playwright") is None
+    else "`unshare` or `ip` is missing (Debian: util-linux, iproute2; scripts/setup.sh --test installs iproute2)"
+    if shutil.which("unshare") is None or shutil.which("ip") is None
     else "network namespaces are not permitted here (unshare -n / -rn)"
     if NETNS is None
     else None
 )
+REQUIRED = os.environ.get("PIPG_REQUIRE_BROWSER", "") == "1"
 
 
 @pytest.mark.browser
 @pytest.mark.slow
-@pytest.mark.skipif(MISSING is not None, reason=MISSING or "")
+@pytest.mark.skipif(MISSING is not None and not REQUIRED, reason=f"{MISSING} (PIPG_REQUIRE_BROWSER=1 fails instead)")
 def test_a_new_user_opens_the_url_sees_the_scene_and_videos_and_approves_a_target():
+    if MISSING is not None:
+        pytest.fail(f"PIPG_REQUIRE_BROWSER=1, but the browser test cannot run: {MISSING}", pytrace=False)
     if SCREENSHOT.exists():
         SCREENSHOT.unlink()
     cmd = f"ip link set lo up && exec {sys.executable} {REPO / 'tests' / 'console' / 'browser_flow.py'} --screenshot {SCREENSHOT}"

@@ -79,7 +79,10 @@ def test_approving_in_the_viser_panel_reaches_the_headset_and_turns_the_probe_gr
     np.testing.assert_allclose(t.pose, t.proposal)
     wait(lambda: probe_color(demo, "psax") == palette.STATE_COLORS["approved"], what="a green psax probe")
     wait(lambda: target(demo, "psax").acknowledged, what="the headset's ack")
-    assert any(e.action == "approval_acked" and e.plane == "psax" for e in demo.console.client.audit())
+    audit = demo.console.client.audit()
+    assert any(e.action == "approval_acked" and e.plane == "psax" for e in audit)
+    approve = next(e for e in audit if e.action == "approve" and e.plane == "psax")
+    assert approve.details["client"] == "viser-console", "the audit log names the console the decision came from"
 
 
 def test_an_adjusted_pose_stays_on_the_skin_and_is_what_the_headset_gets(demo):
@@ -152,4 +155,4 @@ def test_rerunning_the_registration_shows_the_new_one(demo):
 def test_the_command_line_refuses_bad_options():
     r = subprocess.run([sys.executable, "-m", "backend.commands.demo", "--exit-after-approvals", "0"], cwd=REPO,
                        capture_output=True, text=True, timeout=120)  # fmt: skip
-    assert r.returncode == 2 and "at least 1" in r.stderr
+    assert r.returncode == 2 and "--exit-after-approvals: expected an integer >= 1, got 0" in r.stderr

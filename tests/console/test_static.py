@@ -38,9 +38,22 @@ def test_state_colours_in_the_page_are_the_scenes():
         assert re.search(rf"--{state}:\s*{palette.hex_color(rgb)}", css), state
 
 
+def test_video_captions_leave_the_burnt_in_simulation_label_visible():
+    """Simulated frames carry SIMULATION in their top-left corner: a caption must not lie over the video."""
+    css = (STATIC / "style.css").read_text()
+    rules = {sel.strip(): body for sel, body in re.findall(r"([^{}]+)\{([^}]*)\}", re.sub(r"/\*.*?\*/", "", css, flags=re.DOTALL))}
+    panel, caption = rules[".video-panel"], rules[".video-panel figcaption"]
+    assert "position: absolute" not in caption and "position: relative" not in panel
+    assert "flex-direction: column" in panel and "order: 1" in caption, "the caption is a bar below the video"
+    html = (STATIC / "index.html").read_text()
+    assert len(re.findall(r"<figcaption>.*?</figcaption>\s*<video", html)) == 2, "the rule's order moves each caption"
+
+
 def test_the_page_uses_only_documented_endpoints_and_sends_the_token_as_a_bearer():
     js = _app_js()
     assert "Authorization: `Bearer ${cfg.token}`" in js
+    api = re.search(r"async function api\(.*?\n\}", js, re.DOTALL).group(0)
+    assert '"X-PIPG-Client": "expert-page"' in api, "every request names the page for the audit log"
     used = set(re.findall(r"`\$\{sessionPath\(\)\}(/[a-z/]*)", js))
     assert used <= {"/targets", "/targets/", "/audit", "/registrations", "/webrtc/expert"}, used
     assert 'addTransceiver("video", { direction: "recvonly" })' in js
