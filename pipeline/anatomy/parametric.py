@@ -260,8 +260,13 @@ class _Fit:
         dz = np.clip(np.gradient(z, s), -_MAX_SKIN_SLOPE, _MAX_SKIN_SLOPE)
         inv = 1.0 / np.sqrt(1.0 + dz**2)
         bs, bz = s + self.t_sternum * dz * inv, z - self.t_sternum * inv  # offset inward along the sagittal normal
-        bs = np.minimum.accumulate(bs)  # descending from the notch, never turning back up
-        seg = np.hypot(np.diff(bs), np.diff(bz))
+        # Descending from the notch, never turning back up: drop the points where the offset curve
+        # folds back (tight skin curvature) instead of stacking them into a step that would count as bone.
+        keep = np.concatenate([[True], bs[1:] < np.minimum.accumulate(bs)[:-1]])
+        bs, bz = bs[keep], bz[keep]
+        # Arc length of the bone, whose slope is bounded like the skin's above.
+        ds = -np.diff(bs)
+        seg = ds * np.sqrt(1.0 + np.minimum(np.abs(np.diff(bz)) / ds, _MAX_SKIN_SLOPE) ** 2)
         arc = np.concatenate([[0.0], np.cumsum(seg)])
 
         def at(length: np.ndarray | float) -> np.ndarray:

@@ -141,19 +141,25 @@ class SyntheticCase:
         }
 
 
-def synthesize(config: SynthConfig = SynthConfig(), progress: ProgressCallback | None = None) -> SyntheticCase:
-    """Simulate one capture (deterministic given ``config``)."""
-    steps = StagedProgress(progress, {"subject": 1, "scene": 1, "rgb": 4, "depth": 3, "priors": 1})
-    rng = np.random.default_rng(config.seed)
-    steps("subject")
+def simulate_patient(config: SynthConfig, rng: np.random.Generator) -> tuple[Subject, Scene]:
+    """The patient of ``config`` lying on the bed: the first draws of :func:`synthesize` from ``rng``.
+
+    Cheap next to the rendering and the depth frames, for work that needs only the true body.
+    """
     subject = sample_subject(int(rng.integers(2**31)))
     body = synthetic_body()
     params = body.default_params()
     params.shape, params.local_shape = subject.shape_tensor(body), subject.local_tensor(body)
     params = posture_params(body, params, config.posture, rng)
+    return subject, build_scene(body, params, subject, config.bed)
 
+
+def synthesize(config: SynthConfig = SynthConfig(), progress: ProgressCallback | None = None) -> SyntheticCase:
+    """Simulate one capture (deterministic given ``config``)."""
+    steps = StagedProgress(progress, {"scene": 2, "rgb": 4, "depth": 3, "priors": 1})
+    rng = np.random.default_rng(config.seed)
     steps("scene")
-    scene = build_scene(body, params, subject, config.bed)
+    subject, scene = simulate_patient(config, rng)
     R = scene.body_params.R_world_body()[0].double().numpy()
     poses = capture_poses(scene.torso_center, -R[:, 1], -R[:, 0], config.trajectory, rng)
 

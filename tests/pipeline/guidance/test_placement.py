@@ -16,7 +16,6 @@ from pipeline.guidance import (
     PLANES,
     RULES,
     GuidanceError,
-    ProbeTarget,
     place_probes,
     planes_for,
     rule_landmarks,
@@ -26,9 +25,9 @@ from pipeline.guidance import (
 )
 from pipeline.guidance.rules import Aim
 from tests.pipeline.anatomy.bodies import posed
+from tests.pipeline.guidance.anchors import DEG, angle, check_guideline_anchors, contact, signed_angle, tangential, unit
 
 POSTURES = ("supine", "left_lateral", "right_lateral")
-DEG = np.pi / 180
 
 
 @pytest.fixture(scope="module")
@@ -42,34 +41,11 @@ def scenes(anny):
     return out
 
 
-def unit(v):
-    return np.asarray(v, float) / np.linalg.norm(v)
-
-
-def angle(u, v) -> float:
-    return float(np.arccos(np.clip(unit(u) @ unit(v), -1, 1)))
-
-
-def tangential(v, n):
-    return v - (v @ n) * n
-
-
-def signed_angle(u, v, axis) -> float:
-    """Right-handed angle from u to v about ``axis`` (all projected onto the plane normal to it)."""
-    axis = unit(axis)
-    u, v = unit(tangential(u, axis)), unit(tangential(v, axis))
-    return float(np.arctan2(np.cross(u, v) @ axis, u @ v))
-
-
 def aim_direction(aim: Aim, sk: ThoracicSkeleton, at: np.ndarray) -> np.ndarray:
     if aim.landmark is not None:
         return unit(sk.landmarks[aim.landmark] - at)
     assert aim.direction is not None
     return unit(sk.T_world_thorax[:3, :3] @ np.asarray(aim.direction))
-
-
-def contact(t: ProbeTarget, offset: float = 0.003) -> np.ndarray:
-    return t.position - offset * t.beam
 
 
 def test_the_skeleton_provides_what_the_rules_read(scenes):
@@ -158,49 +134,7 @@ def test_beam_and_marker_follow_each_rule(scenes, posture):
 @pytest.mark.parametrize("posture", POSTURES)
 def test_guideline_anchors(scenes, posture):
     _, _, sk, T = scenes[posture]
-    L = sk.landmarks
-    cranial = sk.cranial
-
-    def toward(t, name):
-        return angle(t.marker, tangential(L[name] - contact(t), t.beam))
-
-    # PLAX: left of the sternum, beam toward the spine (posterior), marker toward the right shoulder.
-    plax, psax = T["plax"], T["psax"]
-    assert sk.to_thorax(plax.position)[0] > 0.01
-    assert angle(plax.beam, -sk.anterior) < 35 * DEG
-    assert toward(plax, "right_acromion") < 45 * DEG
-    assert toward(plax, "right_acromion") < toward(plax, "left_acromion")
-    assert plax.marker @ sk.left < 0 and plax.marker @ cranial > 0
-    # PSAX: the same window rotated 90° clockwise (as the operator, looking along the beam, sees it);
-    # its marker then points to the left shoulder (closer to it than to the right one).
-    assert signed_angle(plax.marker, psax.marker, plax.beam) == pytest.approx(np.pi / 2, abs=1e-6)
-    assert toward(psax, "left_acromion") < 45 * DEG
-    assert toward(psax, "left_acromion") < toward(psax, "right_acromion")
-    assert psax.marker @ sk.left > 0 and psax.marker @ cranial > 0
-    # SC4C: nearly flat, 15° to the abdominal wall; SC IVC: 90° counter-clockwise from SC4C, marker cephalad.
-    sc4c, ivc = T["sc4c"], T["sc_ivc"]
-    assert np.pi / 2 - angle(sc4c.beam, -sc4c.surface_normal) == pytest.approx(15 * DEG, abs=0.5 * DEG)
-    # On the skin, SC4C's marker points to the patient's left (3 o'clock; it leans caudally because the
-    # beam leans toward the left shoulder) and SC IVC's is 90° counter-clockwise from there (12 o'clock).
-    n = sc4c.surface_normal  # right-handed about the outward normal = counter-clockwise seen from outside
-    assert abs(signed_angle(sk.left, sc4c.marker, n)) < 50 * DEG
-    assert signed_angle(sk.left, ivc.marker, n) == pytest.approx(np.pi / 2, abs=20 * DEG)
-    assert signed_angle(sc4c.marker, ivc.marker, n) > 60 * DEG
-    assert angle(tangential(ivc.marker, n), tangential(cranial, n)) < 20 * DEG
-    # SSN: beam caudal (down the trunk axis, behind the manubrium), marker toward the left shoulder.
-    _, trunk_up = sk.long_axis()
-    assert T["ssn"].beam @ -trunk_up > 0.7
-    assert T["ssn"].marker @ sk.left > 0.5
-    # A4C at the PMI, beam toward the right shoulder.
-    a4c = T["a4c"]
-    to_rs = unit(L["right_acromion"] - contact(a4c))
-    assert angle(a4c.beam, to_rs) < angle(-a4c.surface_normal, to_rs)
-    # Lung: marker cephalad, beam perpendicular to the skin; left views on the patient's left.
-    for p in PLANES:
-        if p.startswith("lung_"):
-            assert T[p].marker @ cranial > 0.8, p
-    for kind in ("ant_upper", "ant_lower", "lat", "cpa"):
-        assert sk.to_thorax(T[f"lung_l_{kind}"].position)[0] > 0.05 > -0.05 > sk.to_thorax(T[f"lung_r_{kind}"].position)[0]
+    check_guideline_anchors(sk, T)
 
 
 def test_targets_follow_the_posture(scenes):
