@@ -51,7 +51,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--compliance-mm", type=float, default=10.0, help="novice's slip along the skin, SD per direction in mm (default 10)")
     p.add_argument("--compliance-tilt-deg", type=float, default=5.0, help="novice's tilt error SD in degrees (default 5)")
     p.add_argument("--compliance-spin-deg", type=float, default=5.0, help="novice's spin error SD in degrees (default 5)")
-    p.add_argument("--push", choices=PUSH_DIRECTIONS, default="normal", help="e_depth: push the probe onto the skin along the predicted skin normal (default) or beam")
+    p.add_argument(
+        "--push", choices=PUSH_DIRECTIONS, default="beam",
+        help="e_depth: push the probe onto the skin along the predicted beam (default, as the paper) or skin normal",
+    )  # fmt: skip
     p.add_argument(
         "--threads", type=non_negative_int, default=1, help="torch intra-op threads during the run (default 1: the same figures on any machine; 0: torch's default)"
     )

@@ -18,7 +18,16 @@ from pipeline.benchmark.cohort import (
     run_case,
     run_cohort,
 )
-from pipeline.benchmark.config import BENCH_POSTURES, PAPER_PLANES, PLANE_SETS, BenchConfig, BenchError, NoviceConfig
+from pipeline.benchmark.config import (
+    BENCH_POSTURES,
+    METRICS,
+    PAPER_ANATOMY_PLANES,
+    PAPER_PLANES,
+    PLANE_SETS,
+    BenchConfig,
+    BenchError,
+    NoviceConfig,
+)
 from pipeline.benchmark.metrics import PlaneScore, depth_error, score_plane, simulate_novice, skin_contact, torso_errors
 from pipeline.benchmark.report import ReportFiles, check_output_dir, tables_markdown, write_report
 from pipeline.benchmark.summary import Stat, Summary, Target, summarize
@@ -33,6 +42,8 @@ __all__ = [
     "CohortSubject",
     "ModeRun",
     "NoviceConfig",
+    "METRICS",
+    "PAPER_ANATOMY_PLANES",
     "PAPER_PLANES",
     "PLANE_SETS",
     "PlaneScore",

@@ -15,7 +15,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -23,7 +23,7 @@ import torch
 
 from pipeline.anatomy import ThoracicSkeleton, body_surface
 from pipeline.anatomy.surface import BodySurface
-from pipeline.benchmark.config import BenchConfig
+from pipeline.benchmark.config import METRICS, BenchConfig
 from pipeline.benchmark.metrics import PlaneScore, score_plane, torso_errors
 from pipeline.guidance import PLANES, ProbeTarget
 from pipeline.progress import ProgressCallback, no_progress
@@ -345,7 +345,9 @@ def _score_mode(
             continue
         # One stream per (run, case, mode, plane): a plane's novice does not depend on what else ran.
         rng = np.random.default_rng([config.seed, spec.index, MODES.index(mode), PLANES.index(plane)])
-        scores.append(score_plane(surface, predicted[plane], truth_targets[plane], n_thorax, config.novice, rng))
+        score = score_plane(surface, predicted[plane], truth_targets[plane], n_thorax, config.novice, rng)
+        counted = tuple(m for m in METRICS if plane in config.metric_planes(spec.posture, m))
+        scores.append(replace(score, counted_in=counted))
     return tuple(scores), tuple(missing)
 
 

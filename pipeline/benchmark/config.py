@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import PipgError
-from pipeline.guidance import planes_for
+from pipeline.guidance import PLANES, planes_for
 from pipeline.registration import MODES
 from pipeline.synthetic.generate import PRESETS, SynthConfig, preset
 
@@ -40,8 +40,18 @@ PAPER_PLANES: dict[str, tuple[str, ...]] = {
     "left_lateral": tuple(p for p in _PAPER_SUPINE if p not in ("a4c", "lung_l_cpa")),
     "right_lateral": tuple(p for p in _PAPER_SUPINE if p != "lung_r_cpa"),
 }
-#: Plane sets: ``paper`` (above) or ``all`` (every plane the guidance offers in that posture).
+#: The paper's anatomy and utility planes (Experiments, "b. Anatomy alignment error"): the upper and
+#: lower sternum and the point of maximal impulse, "the proximal starting points for SSN, SC4C, and
+#: A4C", in each posture where the guidance's ``paper`` preset offers them (no A4C in left lateral).
+_PAPER_ANATOMY: tuple[str, ...] = ("sc4c", "a4c", "ssn")
+PAPER_ANATOMY_PLANES: dict[str, tuple[str, ...]] = {
+    posture: tuple(p for p in planes_for(posture, "paper") if p in _PAPER_ANATOMY) for posture in BENCH_POSTURES
+}
+#: Plane sets: ``paper`` (each metric on the planes the paper measured it on, above) or ``all``
+#: (every metric on every plane the guidance offers in that posture).
 PLANE_SETS: tuple[str, ...] = ("paper", "all")
+#: The per-plane errors of Table 1.
+METRICS: tuple[str, ...] = ("e_depth", "e_anatomy", "e_utility")
 
 
 #: How the simulated novice moves the probe onto the skin (see :class:`NoviceConfig`).
@@ -79,7 +89,7 @@ class NoviceConfig:
     tilt_sd: float = float(np.deg2rad(5.0))
     spin_sd: float = float(np.deg2rad(5.0))
     press_depth: float = 0.003
-    push: str = "normal"
+    push: str = "beam"
 
     def __post_init__(self) -> None:
         if self.push not in PUSH_DIRECTIONS:
@@ -109,7 +119,7 @@ class BenchConfig:
             optical axis; None keeps the simulator's default.
         prior_bias_sd: Per-view spread (m) of that bias; None keeps the default.
         modes: Registration configurations to run (the paper's Table 2: full, icp_only, rgb_only).
-        planes: ``paper`` (the paper's measured planes per posture) or ``all``.
+        planes: ``paper`` (each metric on the planes the paper measured it on, per posture) or ``all``.
         novice: The simulated novice's compliance error.
         stratify: Pick subjects so that the cohort alternates sex and cycles through BMI bands
             (lean < 22, 22–27, ≥ 27 kg/m²) instead of taking the first draws.
@@ -180,11 +190,18 @@ class BenchConfig:
             hmr = replace(hmr, depth_bias_sd=float(self.prior_bias_sd))
         return replace(base, depth=depth, hmr=hmr)
 
+    def metric_planes(self, posture: str, metric: str) -> tuple[str, ...]:
+        """The planes whose ``metric`` (one of :data:`METRICS`) counts in ``posture``'s tables."""
+        if metric not in METRICS:
+            raise BenchError(f"unknown metric {metric!r}; choose one of {', '.join(METRICS)}")
+        if self.planes == "all":
+            return planes_for(posture, "all")
+        return PAPER_PLANES[posture] if metric == "e_depth" else PAPER_ANATOMY_PLANES[posture]
+
     def scored_planes(self, posture: str) -> tuple[str, ...]:
-        """The planes scored in ``posture``, in the conventions' order."""
-        if self.planes == "paper":
-            return PAPER_PLANES[posture]
-        return planes_for(posture, "all")
+        """The planes scored in ``posture`` (for any metric), in the conventions' order."""
+        wanted = {p for m in METRICS for p in self.metric_planes(posture, m)}
+        return tuple(p for p in PLANES if p in wanted)
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -192,4 +209,14 @@ class BenchConfig:
         return d
 
 
-__all__ = ["BENCH_POSTURES", "BenchConfig", "BenchError", "NoviceConfig", "PAPER_PLANES", "PLANE_SETS", "PUSH_DIRECTIONS"]
+__all__ = [
+    "BENCH_POSTURES",
+    "BenchConfig",
+    "BenchError",
+    "METRICS",
+    "NoviceConfig",
+    "PAPER_ANATOMY_PLANES",
+    "PAPER_PLANES",
+    "PLANE_SETS",
+    "PUSH_DIRECTIONS",
+]

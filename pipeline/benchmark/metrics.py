@@ -39,7 +39,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.anatomy import ThoracicSkeleton
 from pipeline.anatomy.surface import BodySurface
-from pipeline.benchmark.config import NoviceConfig
+from pipeline.benchmark.config import METRICS, NoviceConfig
 from pipeline.guidance import GuidanceError, ProbeTarget, pose_errors, position_error, torso_rotation_error
 from pipeline.guidance.placement import FOOTPRINT_RADIUS
 
@@ -217,6 +217,8 @@ class PlaneScore:
             spin on the predicted thoracic plane).
         guided_tilt, guided_spin: Guided vs true target orientation.
         on_surface: Whether the predicted target's projection ray hit the predicted skin.
+        counted_in: The metrics of :data:`METRICS` for which this plane counts in the tables (the
+            paper measured e_depth and e_anatomy on different planes); every metric is computed.
     """
 
     plane: str
@@ -232,9 +234,12 @@ class PlaneScore:
     guided_tilt: float
     guided_spin: float
     on_surface: bool
+    counted_in: tuple[str, ...] = METRICS
 
     def to_json(self) -> dict[str, object]:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d: dict[str, object] = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d["counted_in"] = list(self.counted_in)
+        return d
 
 
 def _orientation(T_a: np.ndarray, T_b: np.ndarray, n_thorax: np.ndarray) -> tuple[float, float]:

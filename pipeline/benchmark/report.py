@@ -337,9 +337,13 @@ def markdown(run: CohortRun, summary: Summary, context: Mapping[str, Any], figur
             ],
         ),
         "",
-        "Scored planes per posture: "
-        + "; ".join(f"{p}: {', '.join(cfg.scored_planes(p))}" for p in cfg.postures)
-        + f" (plane set `{cfg.planes}`).",
+        f"Planes per metric and posture (plane set `{cfg.planes}`): "
+        + "; ".join(
+            f"{p}: e_depth on {', '.join(cfg.metric_planes(p, 'e_depth'))}, e_anatomy and e_utility on "
+            f"{', '.join(cfg.metric_planes(p, 'e_anatomy'))}"
+            for p in cfg.postures
+        )
+        + ".",
         "",
         "## Metric definitions",
         "",
@@ -357,8 +361,8 @@ def markdown(run: CohortRun, summary: Summary, context: Mapping[str, Any], figur
         "is used (counted above). Both push lines are stored per plane in report.json (e_depth_normal, e_depth_beam); "
         "they differ for tilted beams (SC4C lies ~75° from the skin normal).",
         "- **e_anatomy**: predicted vs ground-truth target position, the ground truth from the same rules on the "
-        "ground-truth body (see the note under Table 1). Scored for every scored plane (the paper scored the upper "
-        "and lower sternum and the PMI).",
+        "ground-truth body (see the note under Table 1). As in the paper, on the SSN, SC4C and A4C targets (the upper "
+        "and lower sternum and the point of maximal impulse) where the posture offers them, under plane set `paper`.",
         f"- **e_utility**: the novice's final probe position vs the ground-truth target. From the e_depth contact "
         f"the novice slips along the skin by N(0, ({1000 * nov.position_sd:.0f} mm)²) per tangent direction and "
         f"holds the probe tilted by N(0, ({np.rad2deg(nov.tilt_sd):.0f}°)²) and spun by "

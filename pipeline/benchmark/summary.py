@@ -16,10 +16,10 @@ from typing import Any
 import numpy as np
 
 from pipeline.benchmark.cohort import CohortRun, ModeRun
+from pipeline.benchmark.config import METRICS
 from pipeline.benchmark.metrics import CONTACT_METHODS, PlaneScore
 from pipeline.benchmark.paper import PAPER_MODE_LABELS, PAPER_TABLE1, PAPER_TABLE2, PAPER_TORSO
 
-METRICS: tuple[str, ...] = ("e_depth", "e_anatomy", "e_utility")
 POSTURE_LABELS: dict[str, str] = {
     "supine": "Supine position",
     "left_lateral": "Left lateral decubitus",
@@ -136,7 +136,8 @@ class Summary:
 
 
 def _mm(scores: Sequence[PlaneScore], metric: str) -> list[float]:
-    return [1000.0 * getattr(s, metric) for s in scores]
+    """``metric`` in mm of the scores that count toward it (see :attr:`PlaneScore.counted_in`)."""
+    return [1000.0 * getattr(s, metric) for s in scores if metric in s.counted_in]
 
 
 def _runs(run: CohortRun, mode: str, posture: str | None = None) -> list[tuple[str, ModeRun]]:
@@ -165,7 +166,7 @@ def _table1(run: CohortRun, mode: str) -> tuple[tuple[Row, ...], tuple[Row, ...]
     for label, m in _runs(run, mode):
         by_subject.setdefault(label, []).extend(m.scores)
     subject_means = {
-        metric: Stat.of(float(np.mean(_mm(v, metric))) for v in by_subject.values() if v) for metric in METRICS
+        metric: Stat.of(float(np.mean(mm)) for v in by_subject.values() if (mm := _mm(v, metric))) for metric in METRICS
     }
     rows.append(Row("subject_mean", "Subject-level mean", subject_means, PAPER_TABLE1["subject_mean"]))
     rows.append(_metric_row("all", "All positional errors", _scores(_runs(run, mode)), PAPER_TABLE1["all"]))
@@ -294,7 +295,7 @@ def summarize(run: CohortRun) -> Summary:
     if table1_mode:
         for label, m in _runs(run, table1_mode):
             for s in m.scores:
-                for metric in METRICS:
+                for metric in s.counted_in:
                     per_subject.setdefault(metric, {}).setdefault(label, []).append(1000.0 * getattr(s, metric))
                     per_plane.setdefault(metric, {}).setdefault(s.plane, []).append(1000.0 * getattr(s, metric))
     per_mode = {

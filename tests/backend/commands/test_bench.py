@@ -52,8 +52,8 @@ def test_bench_refuses_a_non_empty_report_directory(tmp_path):
 def test_bad_options_are_reported_by_name(tmp_path):
     with pytest.raises(PipgError, match="--prior-bias"):
         bench.run(parse("--prior-bias", "lots", "--out", str(tmp_path / "x")))
-    with pytest.raises(PipgError, match="at least one subject"):
-        bench.run(parse("--n", "0", "--out", str(tmp_path / "x")))
+    with pytest.raises(SystemExit):  # argparse: "argument --n: expected an integer >= 1, got 0"
+        parse("--n", "0", "--out", str(tmp_path / "x"))
     with pytest.raises(PipgError, match="depth_noise_scale"):
         bench.run(parse("--depth-noise", "-1", "--out", str(tmp_path / "x")))
     assert not (tmp_path / "x").exists()
@@ -73,9 +73,11 @@ def test_bench_quick_runs_end_to_end_and_writes_the_report(tmp_path):
     assert case["id"] == "S01-supine" and full["mode"] == "full"
     rows = {row["key"]: row for row in doc["summary"]["table1"]}
     if full["ok"]:
-        assert rows["all"]["ours"]["e_depth"]["n"] == len(full["scores"]) == 7
-        mean = np.mean([1000 * s["e_depth"] for s in full["scores"]])
-        assert rows["all"]["ours"]["e_depth"]["mean"] == pytest.approx(mean)
+        assert len(full["scores"]) == 9, "the paper's 7 e_depth planes and its e_anatomy planes A4C and SSN"
+        for metric, n in (("e_depth", 7), ("e_anatomy", 3), ("e_utility", 3)):
+            counted = [1000 * s[metric] for s in full["scores"] if metric in s["counted_in"]]
+            assert rows["all"]["ours"][metric]["n"] == len(counted) == n
+            assert rows["all"]["ours"][metric]["mean"] == pytest.approx(np.mean(counted))
     else:  # a failure is reported, never dropped
         assert doc["summary"]["failures"][0]["case"] == "S01-supine"
     md = (out / "report.md").read_text()

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline.benchmark import (
+    PAPER_ANATOMY_PLANES,
     PAPER_PLANES,
     BenchConfig,
     BenchError,
@@ -81,6 +82,13 @@ def test_the_paper_plane_sets():
     assert PAPER_PLANES["left_lateral"] == tuple(p for p in PAPER_PLANES["supine"] if p != "lung_l_cpa")
     assert all(p in PLANES for ps in PAPER_PLANES.values() for p in ps)
     assert BenchConfig(planes="all").scored_planes("supine") == PLANES
+    # e_anatomy and e_utility on the upper and lower sternum and the PMI (SSN, SC4C, A4C), where offered.
+    assert PAPER_ANATOMY_PLANES["supine"] == ("a4c", "sc4c", "ssn")
+    assert PAPER_ANATOMY_PLANES["left_lateral"] == ("sc4c", "ssn"), "the paper preset has no A4C in left lateral"
+    config = BenchConfig()
+    assert config.metric_planes("supine", "e_depth") == PAPER_PLANES["supine"]
+    assert config.metric_planes("supine", "e_utility") == PAPER_ANATOMY_PLANES["supine"]
+    assert config.scored_planes("left_lateral") == ("plax", "psax", "sc4c", "ssn", "lung_r_ant_upper", "lung_l_ant_upper", "lung_r_cpa")
 
 
 @pytest.mark.slow
@@ -92,7 +100,10 @@ def test_a_case_is_scored_on_every_paper_plane_deterministically():
     a, b = run_case(spec, config), run_case(spec, config)
     assert a.ok and a.modes[0].ok, a.modes[0].error
     run = a.modes[0]
-    assert [s.plane for s in run.scores] == list(PAPER_PLANES["left_lateral"]) and not run.missing_planes
+    assert [s.plane for s in run.scores] == list(config.scored_planes("left_lateral")) and not run.missing_planes
+    for s in run.scores:  # each metric counts on the planes the paper measured it on
+        assert ("e_depth" in s.counted_in) == (s.plane in PAPER_PLANES["left_lateral"])
+        assert ("e_anatomy" in s.counted_in) == (s.plane in PAPER_ANATOMY_PLANES["left_lateral"])
     for s in run.scores:
         assert np.isfinite([s.e_depth, s.e_anatomy, s.e_utility, s.target_tilt]).all()
         assert s.e_depth >= 0 and s.e_anatomy >= 0
@@ -117,7 +128,7 @@ def test_a_failing_registration_is_reported_as_failed_not_dropped():
     full, rgb = run.cases[0].modes
     assert not full.ok and not full.scores
     assert full.error and ": " in full.error  # "<ExceptionType>: message"
-    assert rgb.ok and len(rgb.scores) == len(PAPER_PLANES["supine"])
+    assert rgb.ok and len(rgb.scores) == len(config.scored_planes("supine"))
     s = summarize(run)
     assert s.failures == ({"case": "S01-supine", "mode": "full", "error": full.error},)
     assert s.counts["failed_runs"] == {"full": 1, "rgb_only": 0}
