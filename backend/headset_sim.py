@@ -425,7 +425,7 @@ async def run_headset(config: HeadsetSimConfig, *, case=None, out: Callable[[str
         asyncio.CancelledError: when cancelled (Ctrl-C); the peer is closed first.
     """
     base = config.server.rstrip("/")
-    async with httpx.AsyncClient(timeout=60.0) as http:
+    async with httpx.AsyncClient(timeout=60.0, headers={"X-PIPG-Client": CLIENT_NAME}) as http:  # for the audit log
         session_id, token = config.session_id, config.token
         if config.create:
             headers = {"Authorization": f"Bearer {config.operator_token}"} if config.operator_token else {}

@@ -23,7 +23,7 @@ import numpy as np
 from pipeline.benchmark.cohort import CohortRun
 from pipeline.benchmark.config import BenchError
 from pipeline.benchmark.paper import PAPER_TABLE1, PAPER_TABLE2
-from pipeline.benchmark.summary import GIB, METRICS, Stat, Summary, summarize
+from pipeline.benchmark.summary import GIB, METRICS, Row, Stat, Summary, summarize
 
 REPORT_FORMAT = "pipg-bench"
 REPORT_VERSION = 1
@@ -173,14 +173,19 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(lines)
 
 
+def _counts(row: Row) -> str:
+    """How many values the row's e_depth and e_anatomy means average (they count on different planes)."""
+    n_depth, n_anatomy = row.ours["e_depth"].n, row.ours["e_anatomy"].n
+    return str(n_depth) if n_depth == n_anatomy else f"{n_depth} / {n_anatomy}"
+
+
 def table1_markdown(summary: Summary) -> str:
     """The paper's Table 1 with ours beside it (mm and degrees)."""
-    header = ["Metrics", "n", "e_depth", "paper", "e_anatomy", "paper", "e_utility", "paper"]
+    header = ["Metrics", "n (e_depth / e_anatomy)", "e_depth", "paper", "e_anatomy", "paper", "e_utility", "paper"]
     rows = []
     for r in summary.table1:
-        n = r.ours["e_depth"].n
         unit = "subjects" if r.key == "subject_mean" else "poses"
-        cells = [f"{r.label} e_pos", f"{n} {unit}"]
+        cells = [f"{r.label} e_pos", f"{_counts(r)} {unit}"]
         for m in METRICS:
             cells += [fmt(r.ours[m]), _paper(r.paper.get(m))]
         rows.append(cells)
@@ -192,13 +197,13 @@ def table1_markdown(summary: Summary) -> str:
 
 def table2_markdown(summary: Summary) -> str:
     """The paper's Table 2 (ablation) with ours beside it, plus e_utility and torso angles."""
-    header = ["Metrics e_pos", "n", "Depth & surface", "paper", "Anatomy", "paper", "e_utility", "torso tilt (°)", "torso spin (°)", "torso surface"]
+    header = ["Metrics e_pos", "n (e_depth / e_anatomy)", "Depth & surface", "paper", "Anatomy", "paper", "e_utility", "torso tilt (°)", "torso spin (°)", "torso surface"]
     rows = []
     for r in summary.table2:
         rows.append(
             [
                 r.label,
-                str(r.ours["e_depth"].n),
+                _counts(r),
                 fmt(r.ours["e_depth"]),
                 _paper(r.paper.get("e_depth")),
                 fmt(r.ours["e_anatomy"]),

@@ -222,6 +222,9 @@ def test_headset_sim_end_to_end_against_pipg_serve(tmp_path):
         assert all(info["video"][r]["frames"] > 0 for r in ("fpv", "ultrasound"))
         assert info["headset"]["camera_pose"] is not None
         assert info["jobs"][0]["state"] == "done" and info["jobs"][0]["params"]["capture_id"] == info["captures"][0]["id"]
+        audit = httpx.get(f"{url}/api/sessions/{session}/audit", headers=bearer(expert)).json()
+        stored = next(e for e in audit["entries"] if e["action"] == "registration_stored")
+        assert stored["details"]["client"] == "pipg-headset-sim", "the audit log names the program that asked"
 
         r = httpx.post(f"{url}/api/sessions/{session}/targets/plax/approve", headers=bearer(expert))
         assert r.status_code == 200, r.text
