@@ -17,7 +17,7 @@ and the nearest neighbours are recomputed at every iteration until δ settles.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import trimesh
@@ -90,6 +90,7 @@ class ICPResult:
         correspondences: Correspondences used in the last iteration.
         rms_before: Point-to-plane RMS residual at δ = 0 (m).
         rms_after: Point-to-plane RMS residual at δ (m).
+        vertices: Prior vertices the ICP used (camera-facing, of the configured parts).
     """
 
     delta: float
@@ -98,6 +99,7 @@ class ICPResult:
     correspondences: int
     rms_before: float
     rms_after: float
+    vertices: int | None = None
 
     def failure(self, config: ICPConfig) -> str | None:
         """Why this view's depth cannot be trusted, or None when it can.
@@ -106,6 +108,8 @@ class ICPResult:
         mesh recovery missed the patient) or whose offset ran into the clip limit would
         pull the fusion and the fit toward a wrong place: such a view is left out.
         """
+        if self.vertices == 0:
+            return f"its prior has no {'/'.join(config.parts) or 'vertices'} vertices facing the camera"
         if self.correspondences < MIN_CORRESPONDENCES:
             return f"only {self.correspondences} depth points lie within {config.max_correspondence:.2f} m of its prior"
         if not config.delta_min < self.delta < config.delta_max:
@@ -123,6 +127,7 @@ class ICPResult:
             "iterations": self.iterations,
             "converged": self.converged,
             "correspondences": self.correspondences,
+            "vertices": self.vertices,
             "rms_before_m": finite(self.rms_before),
             "rms_after_m": finite(self.rms_after),
         }
@@ -193,7 +198,7 @@ def register_priors(
             vis = vis[np.isin(p.part_labels[vis], [PART_INDEX[n] for n in config.parts])]
         if len(vis) > config.max_vertices:
             vis = rng.choice(vis, config.max_vertices, replace=False)
-        res = depth_icp(p.vertices[vis], p.optical_axis, cloud, config)
+        res = replace(depth_icp(p.vertices[vis], p.optical_axis, cloud, config), vertices=len(vis))
         results[p.view or ""] = res
         out.append(p.shifted(res.delta))
     return out, results

@@ -99,6 +99,10 @@ def _check_cloud(capture: Capture, priors: list[ViewPrior], margin: float, patie
     near = near_priors(pts, priors, margin) & patient
     if near.sum() < MIN_POINTS:
         n_off_bed = int(patient.sum())
+        if n_off_bed < max(50, 0.01 * len(pts)):  # a few stray points: clutter, not a patient
+            raise RegistrationError(
+                f"only {n_off_bed} of {len(pts)} points lie above the bed plane: the point cloud shows no patient on the bed"
+            )
         if near.sum() >= 0.2 * n_off_bed:  # most of what is off the bed is on the patient: there is just too little
             why = "the point cloud is too sparse on the patient (accumulate more depth frames)"
         else:
@@ -232,7 +236,8 @@ def _drop_unplaced_views(
     if not keep:
         raise RegistrationError(
             "the depth ICP could place none of the priors on the point cloud "
-            "(check that the camera poses and the point cloud share one world frame, in metres)"
+            "(check that the camera poses and the point cloud share one world frame, in metres): "
+            + "; ".join(w.replace(" left out: ", ": ", 1) for w in warnings[-len(rejected):])
         )
     return keep, tuple(rejected)
 

@@ -110,6 +110,19 @@ def test_a_view_the_icp_cannot_place_is_left_out(supine_case, tmp_path):
     assert doc["icp"][moved.view]["used"] is False
 
 
+def test_a_bed_without_a_patient_is_refused(supine_case):
+    rng = np.random.default_rng(0)
+    bed = np.c_[rng.uniform(-1, 1, (20000, 2)), np.full(20000, 0.7)]
+    with pytest.raises(RegistrationError, match="shows no patient on the bed"):
+        register(_with_points(supine_case, bed))
+
+
+def test_priors_without_a_torso_are_named(supine_case):
+    headless = tuple(dataclasses.replace(p, part_labels=np.zeros_like(p.part_labels)) for p in supine_case.capture.priors)
+    with pytest.raises(RegistrationError, match="view 000: its prior has no upper_torso/lower_torso vertices"):
+        register(dataclasses.replace(supine_case.capture, priors=headless))
+
+
 def test_rgb_only_needs_rgb_priors(supine_case):
     bare = dataclasses.replace(supine_case.capture, priors=())
     with pytest.raises(RegistrationError, match="rgb_only fits the RGB mesh-recovery priors alone"):
