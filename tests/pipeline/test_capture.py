@@ -269,3 +269,32 @@ def test_zip_entries_escaping_the_directory_are_refused(tmp_path, rng, entry):
         zf.writestr(entry, "x")
     with pytest.raises(CaptureError, match="escapes the capture directory"):
         load_capture(z)
+
+
+def _value_paths(value, path=()):
+    """Every key/index path into a JSON value."""
+    if path:
+        yield path
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    for k, v in items:
+        yield from _value_paths(v, (*path, k))
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # 1e300 in a pose
+def test_every_malformed_manifest_value_is_a_capture_error(tmp_path, rng):
+    """Each value of the manifest replaced by each of a set of wrong values: a CaptureError or a valid load."""
+    d = _saved(tmp_path, rng)
+    original = json.loads((d / "manifest.json").read_text())
+    wrong_values = [None, "x", -1, 1.5, [], {}, [[1, 2], [3]], True, "../../outside", 1e300]
+    for path in list(_value_paths(original)):
+        for wrong in wrong_values:
+            manifest = json.loads(json.dumps(original))
+            parent = manifest
+            for key in path[:-1]:
+                parent = parent[key]
+            parent[path[-1]] = wrong
+            (d / "manifest.json").write_text(json.dumps(manifest))
+            try:
+                load_capture(d)
+            except CaptureError:
+                pass  # anything else escapes and fails the test, naming the exception
