@@ -177,7 +177,7 @@ def _check_array(name: str, a: Any, shape: tuple[int | None, ...], kind: str = "
         want = "(" + ",".join("N" if s is None else str(s) for s in shape) + ")"
         raise CaptureError(f"{name}: expected shape {want}, got {tuple(a.shape)}")
     if kind == "f":
-        if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        if not _is_real(a):
             raise CaptureError(f"{name}: expected real numbers, got dtype {a.dtype}")
         if not np.all(np.isfinite(a)):
             bad = int(np.size(a) - np.count_nonzero(np.isfinite(a)))

@@ -222,7 +222,7 @@ def _drop_unplaced_views(
     """
     joints = np.stack([p.joints for p in priors])  # (P,J,3)
     deviation = np.linalg.norm(joints - np.median(joints, axis=0), axis=2).mean(axis=1) if len(priors) >= 3 else None
-    keep, rejected = [], []
+    keep, reasons = [], {}
     for i, p in enumerate(priors):
         result = icp.get(p.view) if p.view is not None else None
         why = None if result is None else result.failure(config.icp)
@@ -231,15 +231,15 @@ def _drop_unplaced_views(
         if why is None:
             keep.append(p)
         else:
-            rejected.append(p.view)
-            warnings.append(f"view {p.view} left out: {why}")
+            reasons[p.view] = why
     if not keep:
         raise RegistrationError(
             "the depth ICP could place none of the priors on the point cloud "
             "(check that the camera poses and the point cloud share one world frame, in metres): "
-            + "; ".join(w.replace(" left out: ", ": ", 1) for w in warnings[-len(rejected):])
+            + "; ".join(f"view {view}: {why}" for view, why in reasons.items())
         )
-    return keep, tuple(rejected)
+    warnings.extend(f"view {view} left out: {why}" for view, why in reasons.items())
+    return keep, tuple(reasons)
 
 
 def _fit_cloud(
