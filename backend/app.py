@@ -12,20 +12,25 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import math
 from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, Request
-from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
+from fastapi.routing import iter_route_contexts
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.middleware.body_limit import MAX_BODY_SIZE_SCOPE_KEY
 
+from backend.captures import UploadSlots
 from backend.context import AppContext
+from backend.http_errors import ConsoleMount, JsonTooLarge, allowed_methods, too_large_message, validation_issues
 from backend.registrations import RegisterFn
-from backend.routes import captures, jobs, sessions, system, targets, webrtc
+from backend.routes import captures, jobs, scene, sessions, system, targets, webrtc
+from backend.scenes import SceneRegistry, SceneTickets
 from backend.settings import Settings
+from backend.storage import StorageFull
 from pipeline.errors import PipgError
 
 log = logging.getLogger(__name__)
@@ -57,6 +62,7 @@ TAGS = [
     {"name": "jobs", "description": "Long-running jobs: state, progress stream, cancellation."},
     {"name": "targets", "description": "Proposed probe targets, the expert's approvals and rejections, the audit log."},
     {"name": "webrtc", "description": "Signalling for the headset link and expert viewers."},
+    {"name": "scene", "description": "The session's 3D scene (viser), proxied: its client page, tickets, its websocket."},
 ]
 
 
@@ -88,6 +94,11 @@ def create_app(settings: Settings, *, register: RegisterFn | None = None, static
         lifespan=lifespan,
     )
     app.state.settings = settings
+    app.state.upload_slots = UploadSlots(settings.max_concurrent_uploads)
+    app.add_middleware(JsonTooLarge)
+    # Outside the lifespan: whoever runs a console in this process registers it, before or after start-up.
+    app.state.scenes = SceneRegistry()
+    app.state.scene_tickets = SceneTickets()
 
     @app.exception_handler(PipgError)
     async def pipg_error(request: Request, exc: PipgError) -> JSONResponse:
@@ -95,26 +106,58 @@ def create_app(settings: Settings, *, register: RegisterFn | None = None, static
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
-        # FastAPI's own handler echoes the offending input, which cannot be rendered as JSON
-        # when it holds NaN or infinity (Python's json accepts them in requests): a 500 instead of a 422.
-        return JSONResponse({"detail": _json_safe(jsonable_encoder(exc.errors()))}, status_code=422)
+        # Not FastAPI's own handler: it echoes the offending input (megabytes of it, or NaN, which
+        # JSON cannot render: a 500 instead of a 422).
+        return JSONResponse({"detail": validation_issues(exc.errors())}, status_code=422)
 
-    for module in (system, sessions, captures, jobs, targets, webrtc):
-        app.include_router(module.router)
+    @app.exception_handler(StorageFull)
+    async def storage_full(request: Request, exc: StorageFull) -> JSONResponse:
+        log.error("%s %s: %s", request.method, request.url.path, exc)
+        return JSONResponse({"detail": str(exc)}, status_code=507)
+
+    @app.exception_handler(413)
+    async def too_large(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        detail = exc.detail
+        if detail == "Content Too Large":  # the framework's body limit, which names no limit
+            detail = too_large_message(request.scope.get(MAX_BODY_SIZE_SCOPE_KEY, settings.max_json_bytes))
+        return JSONResponse({"detail": detail}, status_code=413, headers=exc.headers)
+
+    @app.exception_handler(405)
+    async def method_not_allowed(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        # Outside the API only the console's files answer 405, and they allow GET and HEAD.
+        allowed = allowed_methods(app.router.routes, request.url.path) or ["GET", "HEAD"]
+        return JSONResponse({"detail": f"{request.method} is not allowed here; allowed: {', '.join(allowed)}"},
+                            status_code=405, headers={"Allow": ", ".join(allowed)})  # fmt: skip
+
+    for module in (system, sessions, captures, jobs, targets, webrtc, scene):
+        # Bodies are counted as they stream in, whatever Content-Length says (FastAPI's limit, per route so
+        # that JsonTooLarge sees its answer). A capture upload is the one large body, with its own limit.
+        limit = settings.max_upload_bytes if module is captures else settings.max_json_bytes
+        app.include_router(module.router, max_body_size=limit)
     if static_dir is not None and static_dir.is_dir():
-        app.mount("/", StaticFiles(directory=static_dir, html=True), name="console")
+        app.router.routes.append(ConsoleMount("/", app=StaticFiles(directory=static_dir, html=True), name="console"))
+    if settings.operator_token is not None:
+        _document_operator_token(app)
     return app
 
 
-def _json_safe(value: Any) -> Any:
-    """``value`` with non-finite floats replaced by their names ("nan", "inf")."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return str(value)
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    return value
+def _document_operator_token(app: FastAPI) -> None:
+    """Mark session creation as needing a bearer token (the operator's) in the OpenAPI schema.
+
+    Why here: the route is open unless the server has an operator token, so only the app,
+    which knows its settings, can say which.
+    """
+    build = app.openapi
+    paths = [r.path for r in iter_route_contexts(app.routes) if r.endpoint is sessions.create_session]
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = build()
+            for path in paths:
+                schema["paths"][path]["post"]["security"] = [{"HTTPBearer": []}]
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def _version() -> str:

@@ -26,7 +26,10 @@ Delivery: a message counts as delivered once the headset acks it; the ack time i
 stored (``acked_at``, ``withdrawal_acked_at``). When a headset (re)connects, i.e. its
 data channel opens, it is sent every withdrawal it has not acknowledged, then every
 active approval of the session, so that a headset that restarted and lost what it
-showed gets it back; a headset recognises repeats by ``approval_id``.
+showed gets it back; a headset recognises repeats by ``approval_id``. A headset that
+stopped answering the data channel's heartbeat has no link any more (see
+:mod:`backend.webrtc.headset`): decisions made meanwhile are queued (``sent`` 0) and
+reach it on its next connection, like any message it did not acknowledge.
 
 Everything here runs on the event loop (routes, data-channel callbacks).
 """
@@ -43,6 +46,7 @@ import numpy as np
 
 from backend.quality import MAX_OVERRIDE_REASON, override_needed_message, quality_of
 from backend.storage import (
+    Actor,
     ApprovalRecord,
     ApproveOutcome,
     RegistrationRecord,
@@ -168,11 +172,12 @@ class Approvals:
 
     # ------------------------------------------------------------------ decisions
 
-    def approve(self, session_id: str, plane: str, actor: str, pose=None, registration_id: str | None = None,
+    def approve(self, session_id: str, plane: str, actor: str | Actor, pose=None, registration_id: str | None = None,
                 client: str | None = None, *, override: bool = False, override_reason: str | None = None) -> Decision:  # fmt: skip
         """Approve ``plane``'s target of the registration (default: the latest), optionally with ``pose``.
 
-        ``client`` (the ``X-PIPG-Client`` name, if any) goes into the audit entry. A target of a
+        ``actor`` is who decides (the person, or a bare role); it and ``client`` (the ``X-PIPG-Client``
+        name, where ``actor`` carries none) go into the audit entry. A target of a
         low-confidence registration needs ``override`` and a non-empty ``override_reason``; for a
         registration whose check passed they are ignored (nothing is overridden, nothing recorded).
 
@@ -214,7 +219,7 @@ class Approvals:
             sent += self._send_approval(outcome.approval)
         return Decision(outcome, sent)
 
-    def reject(self, session_id: str, plane: str, actor: str, reason: str | None = None,
+    def reject(self, session_id: str, plane: str, actor: str | Actor, reason: str | None = None,
                registration_id: str | None = None, client: str | None = None) -> Decision:  # fmt: skip
         """Reject ``plane``'s target; an approval of it is withdrawn from the headset.
 

@@ -13,6 +13,13 @@ Rules (documented in docs/protocol.md):
 - a valid token of another session, or of the wrong role: **403**;
 - a valid token, but the session or job does not exist: **404**.
 
+Besides a session's own two tokens, the operator (or, on a server without an operator token,
+the holder of the session's own expert token) may issue *named* tokens: one per person, with a
+name and a role, stored the same way (:func:`authenticate_issuer`). The audit log records the
+person behind every decision: a named token's name, or the role for the session's own tokens.
+The name comes only from the token: a named token cannot issue tokens, and the client name
+below is recorded apart from it.
+
 Requests may also name the client program in ``X-PIPG-Client`` (:func:`client_name`);
 decisions record it in the audit log.
 """
@@ -24,12 +31,12 @@ import hmac
 import re
 import secrets
 from dataclasses import dataclass
-from typing import Literal
+from typing import Annotated, Literal, cast
 
 from fastapi import Depends, Header, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from backend.storage import Storage
+from backend.storage import Actor, Storage
 
 Role = Literal["headset", "expert"]
 RoleRequirement = Literal["headset", "expert", "any"]
@@ -58,10 +65,21 @@ def token_digest(token: str) -> str:
 
 @dataclass(frozen=True)
 class Principal:
-    """Who is calling: the session whose token was presented and that token's role."""
+    """Who is calling: the session whose token was presented, that token's role and its person.
+
+    Attributes:
+        name: The person a named token was issued to; the role itself for the session's own tokens.
+        named: True for a named token (:meth:`Storage.issue_token`), False for the session's own.
+    """
 
     session_id: str
     role: Role
+    name: str
+    named: bool = False
+
+    def actor(self, client: str | None = None) -> Actor:
+        """The caller as the audit log records it, with the request's ``X-PIPG-Client`` name."""
+        return Actor(self.role, self.name, client)
 
 
 MISSING_TOKEN = "missing bearer token (send 'Authorization: Bearer <token>')"
@@ -92,22 +110,67 @@ def authenticate(storage: Storage, session_id: str, token: str | None, required:
         raise _unauthorized(MISSING_TOKEN)
     digest = token_digest(token)
     hashes = storage.session_token_hashes(session_id)
-    role: Role | None = None
+    principal: Principal | None = None
     if hashes is not None:
         # Compare against both so that the time taken does not depend on which matched.
         is_headset = hmac.compare_digest(digest, hashes["headset"])
         is_expert = hmac.compare_digest(digest, hashes["expert"])
-        role = "headset" if is_headset else "expert" if is_expert else None
-    if role is None:
+        if is_headset or is_expert:
+            role: Role = "headset" if is_headset else "expert"
+            principal = Principal(session_id, role, role)
+        else:
+            # Looked up by digest: a digest of a random 256-bit token leaks nothing through timing.
+            named = storage.find_named_token(digest)
+            if named is not None and named.session_id == session_id:
+                principal = Principal(session_id, cast(Role, named.role), named.name, named=True)
+    if principal is None:
         if storage.find_token(digest) is None:
             raise _unauthorized("unknown bearer token")
         # A valid token, so saying whether the session exists reveals nothing to a stranger.
         if hashes is None:
             raise HTTPException(status.HTTP_404_NOT_FOUND, f"no such session {session_id}")
         raise HTTPException(status.HTTP_403_FORBIDDEN, "this token belongs to another session")
-    if required != "any" and role != required:
-        raise HTTPException(status.HTTP_403_FORBIDDEN, f"this endpoint needs the {required} token, not the {role} token")
-    return Principal(session_id, role)
+    if required != "any" and principal.role != required:
+        raise HTTPException(status.HTTP_403_FORBIDDEN,
+                            f"this endpoint needs the {required} token, not the {principal.role} token")  # fmt: skip
+    return principal
+
+
+#: The person recorded for the operator token, which names no one.
+OPERATOR = Actor("operator", "operator")
+
+
+def _is_operator(expected: str, token: str) -> bool:
+    return hmac.compare_digest(token_digest(token), token_digest(expected))
+
+
+def authenticate_issuer(storage: Storage, operator_token: str | None, session_id: str, token: str | None) -> Actor:
+    """Check that ``token`` may issue named tokens for ``session_id``; returns the issuer.
+
+    The issuer vouches for the name, so it must be someone the service already trusts with
+    the session: the operator (who created it) where the server has an operator token, else the
+    holder of the session's own expert token (the credential its creator received). A named token
+    never issues: its holder could otherwise give a token any name, themselves included.
+
+    Raises:
+        HTTPException: 401 (missing or unknown token), 403 (not an issuer), 404 (no such session).
+    """
+    if not token:
+        raise _unauthorized(MISSING_TOKEN)
+    if operator_token is not None:
+        if _is_operator(operator_token, token):
+            if storage.get_session(session_id) is None:
+                raise HTTPException(status.HTTP_404_NOT_FOUND, f"no such session {session_id}")
+            return OPERATOR
+        if storage.find_token(token_digest(token)) is None:
+            raise _unauthorized("unknown bearer token")
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "this server issues named tokens only with the operator token")
+    who = authenticate(storage, session_id, token, "expert")
+    if who.named:
+        raise HTTPException(status.HTTP_403_FORBIDDEN,
+                            f"a named token cannot issue tokens (this one is {who.name!r}'s); ask whoever holds "
+                            "the session's own expert token")  # fmt: skip
+    return who.actor()
 
 
 def check_operator(expected: str | None, token: str | None) -> None:
@@ -117,8 +180,30 @@ def check_operator(expected: str | None, token: str | None) -> None:
     if not token:
         raise _unauthorized("this server requires the operator token to create sessions "
                             "(send 'Authorization: Bearer <operator token>')")  # fmt: skip
-    if not hmac.compare_digest(token_digest(token), token_digest(expected)):
+    if not _is_operator(expected, token):
         raise HTTPException(status.HTTP_403_FORBIDDEN, "wrong operator token")
+
+
+def require_operator(
+    request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)]
+) -> Actor:
+    """A FastAPI dependency for the operator's endpoints (the records of deleted sessions).
+
+    Raises:
+        HTTPException: 403 on a server without an operator token (nobody is the operator there:
+            such records are read on the server, ``pipg audit``) or for a wrong token; 401 without one.
+    """
+    expected: str | None = request.app.state.settings.operator_token
+    if expected is None:
+        raise HTTPException(status.HTTP_403_FORBIDDEN,
+                            "this server has no operator token, so it serves no operator records; start it with "
+                            "--operator-token, or read them where the data lives with 'pipg audit'")  # fmt: skip
+    token = credentials.credentials if credentials else None
+    if not token:
+        raise _missing_token(request)
+    if not _is_operator(expected, token):
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "this endpoint needs the operator token")
+    return OPERATOR
 
 
 def _storage(request: Request) -> Storage:
@@ -161,7 +246,9 @@ def require_role(required: RoleRequirement):
 
 
 def client_name(
-    x_pipg_client: str | None = Header(None, alias=CLIENT_HEADER, description="the calling program, for the audit log"),
+    x_pipg_client: str | None = Header(None, alias=CLIENT_HEADER, description="the calling program, for the audit log",
+                                       # Documented only: the check below answers 400 with the rule, not a 422.
+                                       json_schema_extra={"pattern": f"^{CLIENT_NAME.pattern}$"}),
 ) -> str | None:
     """A FastAPI dependency: the request's ``X-PIPG-Client`` name (None if not sent).
 
@@ -176,3 +263,16 @@ def client_name(
                             f"{CLIENT_HEADER} must be 1 to 64 characters (letters, digits, space and ._:/()+-), "
                             f"starting with a letter or digit; got {x_pipg_client[:80]!r}")  # fmt: skip
     return name
+
+
+def require_issuer(
+    request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)]
+) -> Actor:
+    """A FastAPI dependency: the issuer of a named token for the route's ``{session_id}``
+    (:func:`authenticate_issuer`; the route adds the client name). It needs only the request and the
+    bearer token, so the API's routes run it before they read the body."""
+    token = credentials.credentials if credentials else None
+    if not token:
+        raise _missing_token(request)
+    return authenticate_issuer(_storage(request), request.app.state.settings.operator_token,
+                               request.path_params["session_id"], token)  # fmt: skip

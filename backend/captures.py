@@ -8,28 +8,52 @@ file is then validated with :func:`pipeline.capture.load_capture` (the capture
 format's only reader, in a worker thread since it decodes every image); only a
 valid capture is moved into the session, with its row, in one transaction. Every
 failure path deletes the staging file, so nothing partial is ever kept.
+
+Each upload holds a socket, a staging file and, while it is validated, a worker
+thread, so uploads are bounded in number (:class:`UploadSlots`: 503 past the
+limit) and in time between two chunks (408 for a stalled client). A client that
+disconnects mid-upload is logged in one line: it is a network event, not a bug.
+A full disk answers 507 (:class:`backend.storage.StorageFull`).
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import hashlib
-from collections.abc import AsyncIterator
+import logging
+from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 
 from fastapi import HTTPException, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.formparsers import MultiPartException, MultiPartParser
+from starlette.requests import ClientDisconnect
 
-from backend.storage import CaptureRecord, Storage, fsync_file
+from backend.storage import (
+    CaptureRecord,
+    Storage,
+    StorageFull,
+    fsync_file,
+    is_disk_full,
+)
 from pipeline.capture import CaptureLimits, load_capture
 from pipeline.errors import CaptureError
 
 RAW_TYPES = ("application/zip", "application/x-zip-compressed", "application/octet-stream")
 FORM_FIELD = "capture"
 _CHUNK = 1 << 20
+#: ``Retry-After`` (seconds) of a 503 for an upload over the concurrency limit.
+RETRY_AFTER_S = 5
+
+log = logging.getLogger(__name__)
 
 
 class UploadTooLarge(Exception):
+    pass
+
+
+class UploadStalled(Exception):
     pass
 
 
@@ -37,26 +61,74 @@ def _too_large(limit: int) -> HTTPException:
     return HTTPException(413, f"the capture upload exceeds the limit of {limit} bytes")
 
 
-async def _limited(stream: AsyncIterator[bytes], limit: int) -> AsyncIterator[bytes]:
-    total = 0
-    async for chunk in stream:
-        total += len(chunk)
-        if total > limit:
-            raise UploadTooLarge
-        yield chunk
+class UploadSlots:
+    """At most ``limit`` uploads at once (used on the event loop only, hence no lock).
+
+    Why a count and not a queue: a waiting upload would still hold its socket, which is
+    what the limit protects; the client is told to come back instead (503, ``Retry-After``).
+    """
+
+    def __init__(self, limit: int):
+        self.limit = limit
+        self.active = 0
+
+    @contextlib.contextmanager
+    def slot(self) -> Iterator[None]:
+        """Hold one slot for the ``with`` block.
+
+        Raises:
+            HTTPException: 503 with ``Retry-After`` while all slots are taken.
+        """
+        if self.active >= self.limit:
+            raise HTTPException(503, f"{self.limit} capture uploads are in progress, the most this server takes at "
+                                     f"once; retry in {RETRY_AFTER_S} s",
+                                headers={"Retry-After": str(RETRY_AFTER_S), "Connection": "close"})  # fmt: skip
+        self.active += 1
+        try:
+            yield
+        finally:
+            self.active -= 1
 
 
-async def _stage_raw(request: Request, dest: Path, limit: int) -> str:
+class _UploadBody:
+    """A request body read as an upload: at most ``limit`` bytes, none of its gaps over ``read_timeout_s``.
+
+    ``received`` counts the bytes read so far (for the log line of a disconnect).
+    """
+
+    def __init__(self, request: Request, limit: int, read_timeout_s: float):
+        self._request = request
+        self.limit = limit
+        self.read_timeout_s = read_timeout_s
+        self.received = 0
+
+    async def chunks(self) -> AsyncIterator[bytes]:
+        stream = self._request.stream()
+        while True:
+            try:
+                async with asyncio.timeout(self.read_timeout_s):
+                    chunk = await anext(stream)
+            except StopAsyncIteration:
+                return
+            except TimeoutError:
+                raise UploadStalled from None
+            self.received += len(chunk)
+            if self.received > self.limit:
+                raise UploadTooLarge
+            yield chunk
+
+
+async def _stage_raw(body: _UploadBody, request: Request, dest: Path) -> str:
     h = hashlib.sha256()
     with open(dest, "wb") as f:
-        async for chunk in _limited(request.stream(), limit):
+        async for chunk in body.chunks():
             h.update(chunk)
             f.write(chunk)
     return h.hexdigest()
 
 
-async def _stage_form(request: Request, dest: Path, limit: int) -> str:
-    parser = MultiPartParser(request.headers, _limited(request.stream(), limit), max_files=1, max_fields=16)
+async def _stage_form(body: _UploadBody, request: Request, dest: Path) -> str:
+    parser = MultiPartParser(request.headers, body.chunks(), max_files=1, max_fields=16)
     try:
         form = await parser.parse()
     except MultiPartException as e:
@@ -76,12 +148,19 @@ async def _stage_form(request: Request, dest: Path, limit: int) -> str:
 
 
 async def receive_capture(request: Request, storage: Storage, session_id: str, limit: int,
-                          limits: CaptureLimits = CaptureLimits()) -> CaptureRecord:  # fmt: skip
+                          limits: CaptureLimits = CaptureLimits(), *, read_timeout_s: float = 30.0,
+                          slots: UploadSlots | None = None) -> CaptureRecord:  # fmt: skip
     """Store the capture in ``request``'s body for ``session_id``, or raise an HTTPException.
 
+    Args:
+        read_timeout_s: The longest wait for the next chunk of the body.
+        slots: The server's upload slots; None for no limit on concurrent uploads.
+
     Raises:
-        HTTPException: 400 (empty or malformed body), 413 (over ``limit`` bytes),
-            415 (unsupported content type), 422 (not a valid capture, with the reason).
+        HTTPException: 400 (empty or malformed body; the client disconnected), 408 (no data
+            for ``read_timeout_s``), 413 (over ``limit`` bytes), 415 (unsupported content type),
+            422 (not a valid capture, with the reason), 503 (all upload slots taken).
+        StorageFull: the disk is full (507).
     """
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype not in RAW_TYPES and ctype != "multipart/form-data":
@@ -92,12 +171,26 @@ async def receive_capture(request: Request, storage: Storage, session_id: str, l
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > limit:
         raise _too_large(limit)
+    with slots.slot() if slots is not None else contextlib.nullcontext():
+        return await _receive(request, storage, session_id, ctype, _UploadBody(request, limit, read_timeout_s), limits)
+
+
+async def _receive(request: Request, storage: Storage, session_id: str, ctype: str, body: _UploadBody,
+                   limits: CaptureLimits) -> CaptureRecord:  # fmt: skip
     staged = storage.staging_path(".zip")
     try:
         try:
-            digest = await (_stage_form if ctype == "multipart/form-data" else _stage_raw)(request, staged, limit)
+            digest = await (_stage_form if ctype == "multipart/form-data" else _stage_raw)(body, request, staged)
         except UploadTooLarge:
-            raise _too_large(limit) from None
+            raise _too_large(body.limit) from None
+        except UploadStalled:
+            log.info("capture upload to session %s: no data for %g s after %d bytes; abandoned",
+                     session_id, body.read_timeout_s, body.received)  # fmt: skip
+            raise HTTPException(408, f"the upload stalled: no data for {body.read_timeout_s:g} s; send it again",
+                                headers={"Connection": "close"}) from None  # fmt: skip
+        except ClientDisconnect:
+            log.info("capture upload to session %s: the client disconnected after %d bytes", session_id, body.received)
+            raise HTTPException(400, "the client disconnected during the upload") from None
         if staged.stat().st_size == 0:
             raise HTTPException(400, "the request body is empty; send the capture .zip")
         try:
@@ -111,5 +204,9 @@ async def receive_capture(request: Request, storage: Storage, session_id: str, l
                 n_priors=len(capture.priors), posture_hint=capture.posture_hint, simulation=capture.is_simulation,
             )
         )  # fmt: skip
+    except OSError as e:  # staging on a full disk (a full disk in the store raises StorageFull itself)
+        if is_disk_full(e):
+            raise StorageFull("the upload was not stored") from e
+        raise
     finally:
         staged.unlink(missing_ok=True)

@@ -16,7 +16,8 @@ from collections.abc import Sequence
 from pipeline.errors import PipgError
 
 #: Command modules, in the order ``pipg --help`` lists them.
-COMMANDS: tuple[str, ...] = ("demo", "synth", "import_", "register", "bench", "serve", "headset_sim", "check", "body")
+COMMANDS: tuple[str, ...] = ("demo", "synth", "import_", "register", "bench", "serve", "audit", "headset_sim", "check",
+                             "body")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:

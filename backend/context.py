@@ -49,7 +49,7 @@ class AppContext:
 
     @classmethod
     async def start(cls, settings: Settings, register: RegisterFn | None = None) -> "AppContext":
-        storage = Storage.open(settings.data_dir)
+        storage = Storage.open(settings.data_dir, disk_reserve_bytes=settings.disk_reserve_bytes)
         jobs = JobRunner(storage, settings.max_concurrent_jobs)
         jobs.start(asyncio.get_running_loop())
         hub = PeerHub(
@@ -58,10 +58,13 @@ class AppContext:
                 ice_servers=settings.ice_servers,
                 connect_timeout_s=settings.webrtc_connect_timeout_s,
                 ack_timeout_s=settings.ack_timeout_s,
+                heartbeat_interval_s=settings.heartbeat_interval_s,
+                heartbeat_timeout_s=settings.heartbeat_timeout_s,
             )
         )
         approvals = Approvals(storage, hub, max_adjustment_m=settings.max_adjustment_m, ack_warn_s=settings.ack_timeout_s)
-        ctx = cls(settings, storage, jobs, hub, Registrations(storage, jobs, register), approvals, asyncio.get_running_loop())
+        registrations = Registrations(storage, jobs, register, settings.capture_limits)
+        ctx = cls(settings, storage, jobs, hub, registrations, approvals, asyncio.get_running_loop())
         jobs.add_listener(ctx._forward_job)
         # Import the registration pipeline off the event loop now, not inside the first request.
         ctx.pipeline_import = asyncio.get_running_loop().run_in_executor(None, ctx._warm_up)

@@ -12,7 +12,8 @@ everything a real headset does, in order, with aiortc and httpx:
 6. stream first-person video rendered from the simulated scene along a slow path around
    the bed, a synthetic B-mode ultrasound video, and ``camera_pose`` messages along the path;
 7. print ``job_progress``, ``registration_ready``, ``target_approved`` (plane, position in mm,
-   orientation wxyz) and ``target_withdrawn`` messages, acknowledging each after printing;
+   orientation wxyz) and ``target_withdrawn`` messages, acknowledging each after printing
+   (the backend's heartbeat ``ping`` is acknowledged by the channel itself);
 8. exit after N distinct approvals, or when cancelled (Ctrl-C), closing the peer.
 
 CPU use is kept modest (the demo runs the server and the registration on the same two

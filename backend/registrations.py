@@ -33,7 +33,8 @@ from typing import Any, Protocol
 
 from backend.jobs import JobRunner, ProgressFn
 from backend.quality import quality_of
-from backend.storage import JobRecord, Storage
+from backend.storage import Actor, CaptureRecord, JobRecord, Storage
+from pipeline.capture import CaptureLimits
 from pipeline.errors import PipgError
 
 REGISTRATION_JOB = "registration"
@@ -149,6 +150,23 @@ def _forward_only(progress: ProgressFn) -> ProgressFn:
     return report
 
 
+def _check_priors(options: RegistrationOptions, capture: CaptureRecord) -> None:
+    """Refuse, when asked, the options that the pipeline would refuse for this capture a moment later.
+
+    Its rules (``pipeline.registration.priors.get_provider``, ``register_body``): priors
+    ``capture`` need a capture with priors; ``rgb_only`` fits RGB priors alone, so with
+    ``auto`` it too needs them (``auto`` falls back to the point cloud).
+    """
+    if capture.n_priors > 0:
+        return
+    if options.priors == "capture":
+        raise RegistrationRequestError(f"priors 'capture' need a capture with priors, and capture {capture.id} has "
+                                       "none; use priors auto or pointcloud", 422)  # fmt: skip
+    if options.mode == "rgb_only":
+        raise RegistrationRequestError(f"mode rgb_only fits the capture's RGB priors alone, and capture {capture.id} "
+                                       "has none; use mode full or icp_only", 422)  # fmt: skip
+
+
 class Registrations:
     """Starts registration jobs and stores their results.
 
@@ -156,12 +174,16 @@ class Registrations:
         storage: The store.
         runner: The job runner.
         register: The registration function; None resolves :func:`default_register` per request.
+        capture_limits: The limits uploads were checked with; a job loads its capture with
+            the same ones, so that what was accepted is never refused later.
     """
 
-    def __init__(self, storage: Storage, runner: JobRunner, register: RegisterFn | None = None):
+    def __init__(self, storage: Storage, runner: JobRunner, register: RegisterFn | None = None,
+                 capture_limits: CaptureLimits | None = None):  # fmt: skip
         self.storage = storage
         self.runner = runner
         self._register = register
+        self.capture_limits = capture_limits or CaptureLimits()
 
     def resolve(self) -> RegisterFn:
         """The registration function; the first call imports the pipeline (torch: seconds), so
@@ -182,16 +204,17 @@ class Registrations:
 
     def start(self, session_id: str, capture_id: str | None = None,
               options: RegistrationOptions = RegistrationOptions(), *,
-              requested_by: str | None = None, client: str | None = None) -> JobRecord:  # fmt: skip
+              requested_by: str | Actor | None = None, client: str | None = None) -> JobRecord:  # fmt: skip
         """Queue a registration of ``capture_id`` (default: the session's latest capture).
 
         The job's params are ``{"capture_id", "mode", "priors", "preset"}``; its result
         ``{"registration_id", "targets", "quality"}`` (the number of proposed targets, the
         registration's normalised quality check, :mod:`backend.quality`). ``requested_by``
-        (a role) and ``client`` (``X-PIPG-Client``) go into the ``registration_stored`` audit entry.
+        (a role or the person) and ``client`` (``X-PIPG-Client``) go into the ``registration_stored`` audit entry.
 
         Raises:
-            RegistrationRequestError: no such capture in this session (404) or none uploaded (409).
+            RegistrationRequestError: no such capture in this session (404), none uploaded (409), or
+                options that this capture cannot satisfy (422: it has no priors to use).
             RegistrationUnavailable: no registration pipeline.
         """
         if capture_id is None:
@@ -203,14 +226,15 @@ class Registrations:
             capture = self.storage.get_capture(capture_id)
             if capture is None or capture.session_id != session_id:
                 raise RegistrationRequestError(f"no capture {capture_id} in this session", 404)
+        _check_priors(options, capture)
         register = self.resolve()  # fail now (503) rather than in the job; imported already, see warm_up
-        storage = self.storage
+        storage, limits = self.storage, self.capture_limits
 
         def job(progress: ProgressFn) -> dict[str, Any]:
             from pipeline.capture import load_capture
 
             progress("load_capture", 0.0)
-            cap = load_capture(storage.abspath(capture.path))
+            cap = load_capture(storage.abspath(capture.path), limits)
             result = register(cap, config=options.to_config(), progress=_forward_only(progress))
             progress("saving", 1.0)
             staged = storage.staging_path(".registration")

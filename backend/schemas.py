@@ -11,7 +11,14 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator, model_validator
 
 from backend.quality import MAX_OVERRIDE_REASON
-from backend.storage import ApprovalRecord, AuditRecord, CaptureRecord, JobRecord, RegistrationRecord
+from backend.storage import (
+    ApprovalRecord,
+    AuditRecord,
+    CaptureRecord,
+    DeletedSessionRecord,
+    JobRecord,
+    RegistrationRecord,
+)
 from backend.webrtc.messages import ProtocolError, rigid_transform
 
 Matrix4 = list[list[float]]
@@ -21,6 +28,21 @@ class ErrorResponse(BaseModel):
     """Every error answer: a human-readable reason."""
 
     detail: str = Field(examples=["this endpoint needs the expert token, not the headset token"])
+
+
+class ValidationIssue(BaseModel):
+    """One problem the framework found in a request (its validation error, without the offending input)."""
+
+    loc: list[str | int] = Field(description="where: e.g. [\"body\", \"T_world_probe\", 3, 0]")
+    msg: str
+    type: str = Field(examples=["missing", "literal_error", "json_invalid"])
+    ctx: dict[str, Any] | None = Field(None, description="the rule that failed, e.g. {\"max_length\": 200}")
+
+
+class UnprocessableResponse(BaseModel):
+    """A 422: the framework's list of validation issues, or the service's own reason (a string)."""
+
+    detail: str | list[ValidationIssue]
 
 
 class Health(BaseModel):
@@ -40,6 +62,42 @@ class SessionCreated(BaseModel):
     id: str
     headset_token: str = Field(description="give to the headset; authorises headset endpoints of this session")
     expert_token: str = Field(description="give to the remote expert; authorises expert endpoints of this session")
+    created_at: float
+
+
+#: Names a person may not be given: the audit log records these for the session's own tokens,
+#: the operator token and the service itself, so a person so named could pass for one of them.
+RESERVED_NAMES = frozenset({"headset", "expert", "operator", "system"})
+
+
+class TokenIssue(BaseModel):
+    """A token for one person: the audit log records this name with everything the token does."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(min_length=1, max_length=100, examples=["Dr. Ada Lovelace"],
+                      description="the person, as the audit log shows them")  # fmt: skip
+    role: Literal["headset", "expert"] = Field("expert", description="what the token authorises, as a session's own token")
+
+    @field_validator("name")
+    @classmethod
+    def _a_name(cls, v: str) -> str:
+        v = v.strip()
+        if not v or not v.isprintable():
+            raise ValueError("name must be printable text (no control characters), not blank")
+        if v.lower() in RESERVED_NAMES:
+            raise ValueError(f"{v!r} is reserved: the audit log uses it for a session's own tokens, the operator "
+                             "and the service; give the person's name")  # fmt: skip
+        return v
+
+
+class TokenIssued(BaseModel):
+    """A named token, returned only here; the server stores its SHA-256 digest."""
+
+    id: str = Field(description="the token's id (not a secret), as the token_issued audit entry names it")
+    session_id: str
+    name: str
+    role: Literal["headset", "expert"]
+    token: str = Field(description="give to that person; authorises the role's endpoints of this session")
     created_at: float
 
 
@@ -89,7 +147,11 @@ class JobInfo(BaseModel):
 class RegistrationRequest(BaseModel):
     """Options of a registration (all optional). Values mirror ``pipg register``."""
 
-    model_config = ConfigDict(extra="forbid")
+    # The combination refused below, in the schema too (so that clients and fuzzers know it).
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"not": {
+        "required": ["mode", "priors"],
+        "properties": {"mode": {"const": "rgb_only"}, "priors": {"const": "pointcloud"}},
+    }})  # fmt: skip
     capture_id: str | None = Field(None, description="capture to register; default: the session's latest capture")
     mode: Literal["full", "icp_only", "rgb_only"] = Field(
         "full", description="the paper's configurations: full pipeline, ICP without part matching, RGB priors only"
@@ -100,6 +162,15 @@ class RegistrationRequest(BaseModel):
     preset: Literal["paper", "reachable", "all"] = Field(
         "paper", description="which scan planes each posture offers (paper: the paper's pilot)"
     )
+
+    @model_validator(mode="after")
+    def _rgb_only_needs_rgb_priors(self):
+        # The pipeline's own rule (pipeline.registration.pipeline.register_body): refused here, when it
+        # is asked for, rather than as a job that fails a moment later.
+        if self.mode == "rgb_only" and self.priors == "pointcloud":
+            raise ValueError("mode rgb_only fits the RGB mesh-recovery priors alone, so it cannot use priors "
+                             "'pointcloud'; use priors auto or capture, or mode full or icp_only")  # fmt: skip
+        return self
 
 
 class QualityInfo(BaseModel):
@@ -151,7 +222,12 @@ class PoseInfo(BaseModel):
 
 class HeadsetInfo(BaseModel):
     connected: bool = Field(description="a headset peer connection is established")
-    connection_state: str | None = Field(None, description="new, connecting, connected, failed or closed")
+    connection_state: str | None = Field(
+        None,
+        description="new, connecting, connected, failed or closed; `lost`: the headset stopped answering the data "
+        "channel's heartbeat and its link was closed (it must reconnect); null: no headset link",
+    )
+    lost_at: float | None = Field(None, description="when the headset was declared lost (Unix s), while `lost`")
     data_channel_open: bool = False
     tracks: list[str] = Field([], description="roles of the received video tracks, in m-line order")
     camera_pose: PoseInfo | None = Field(None, description="latest camera_pose (T_world_camera)")
@@ -184,6 +260,15 @@ class SdpAnswer(BaseModel):
         description="role of each video m-line, in order: for the headset what the backend will treat each "
         "track as; for an expert what it will receive on each (null: inactive)"
     )
+
+
+class SceneTicket(BaseModel):
+    """A short-lived, single-use credential for one websocket to the session's 3D scene."""
+
+    ticket: str = Field(description="goes in the websocket URL's `ticket` query parameter; opens one connection")
+    expires_in_s: float = Field(description="seconds left to open the websocket")
+    client: str = Field(description="path of viser's client page, to embed (it needs no token)")
+    websocket: str = Field(description="path and query of the scene's websocket, ticket included")
 
 
 # --------------------------------------------------------------------------- targets and approvals
@@ -314,11 +399,14 @@ class RejectResult(BaseModel):
 
 
 class AuditEntry(BaseModel):
-    """One audited event: who (role) did what, when, to which plane of which registration."""
+    """One audited event: who (role and person) did what, when, to which plane of which registration."""
 
     id: int
     time: float
     actor: str = Field(description="role: operator, headset, expert, or system")
+    actor_name: str = Field(description="the person: a named token's name; the role for a session's own tokens, "
+                                        "the operator token and the system")  # fmt: skip
+    client: str | None = Field(None, description="the program the request declared (X-PIPG-Client), if any")
     action: str = Field(
         examples=["approve"],
         description="session_created, capture_uploaded, registration_stored, approve, reject, approval_acked, "
@@ -333,10 +421,49 @@ class AuditEntry(BaseModel):
 
     @classmethod
     def of(cls, a: AuditRecord) -> "AuditEntry":
-        return cls(id=a.id, time=a.time, actor=a.actor, action=a.action, plane=a.plane, registration_id=a.registration_id,
-                   details=dict(a.details))  # fmt: skip
+        return cls(id=a.id, time=a.time, actor=a.actor, actor_name=a.actor_name, client=a.client, action=a.action,
+                   plane=a.plane, registration_id=a.registration_id, details=dict(a.details))  # fmt: skip
 
 
 class AuditLog(BaseModel):
     session_id: str
+    entries: list[AuditEntry]
+
+
+# --------------------------------------------------------------------------- retention (deleted sessions)
+
+
+class PersonInfo(BaseModel):
+    """Who did something: role, person and declared client (as in an audit entry)."""
+
+    role: str
+    name: str
+    client: str | None = None
+
+
+class DeletedSessionInfo(BaseModel):
+    """The tombstone of a deleted session: its data is gone, its record stays."""
+
+    id: str
+    label: str | None
+    created_at: float
+    deleted_at: float
+    deleted_by: PersonInfo
+
+    @classmethod
+    def of(cls, d: DeletedSessionRecord) -> DeletedSessionInfo:
+        return cls(id=d.id, label=d.label, created_at=d.created_at, deleted_at=d.deleted_at,
+                   deleted_by=PersonInfo(role=d.deleted_by.role, name=d.deleted_by.name, client=d.deleted_by.client))  # fmt: skip
+
+
+class DeletedSessionList(BaseModel):
+    sessions: list[DeletedSessionInfo] = Field(description="oldest deletion first")
+
+
+class SessionRecordExport(BaseModel):
+    """A deleted session's full record: its tombstone and every audit entry, oldest first."""
+
+    format: Literal["pipg-session-record"] = "pipg-session-record"
+    version: Literal[1] = 1
+    session: DeletedSessionInfo
     entries: list[AuditEntry]

@@ -7,6 +7,7 @@ Layout::
     <data_dir>/sessions/<session_id>/captures/<capture_id>.zip
     <data_dir>/sessions/<session_id>/registrations/<registration_id>/   result.json, targets.json, ...
     <data_dir>/tmp/                                  staging area (same file system, emptied at start)
+    <data_dir>/reserve                               space set aside for deleting on a full disk
 
 Why this design: a restart must lose nothing and a failure must leave nothing
 half-written. Rows change only inside transactions (``BEGIN IMMEDIATE`` ... ``COMMIT``),
@@ -25,7 +26,9 @@ Times are Unix seconds (float). Rigid transforms are stored as JSON 4x4 nested l
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
+import logging
 import os
 import shutil
 import sqlite3
@@ -33,15 +36,19 @@ import threading
 import time
 import uuid
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+log = logging.getLogger(__name__)
+
 #: 2: ``approvals.withdrawal_acked_at`` (the headset's ack of a ``target_withdrawn``).
 #: 3: ``approvals.override_reason`` (an approval of a low-confidence registration's target).
-SCHEMA_VERSION = 3
+#: 4: named tokens (``tokens``), the person in the audit (``audit.actor_name``, ``audit.client``),
+#:    tombstones of deleted sessions (``deleted_sessions``).
+SCHEMA_VERSION = 4
 
 JOB_STATES = ("queued", "running", "done", "failed", "cancelled")
 TERMINAL_JOB_STATES = frozenset({"done", "failed", "cancelled"})
@@ -124,6 +131,8 @@ CREATE TABLE IF NOT EXISTS approvals (
 );
 CREATE INDEX IF NOT EXISTS approvals_target ON approvals(registration_id, plane, decided_at);
 -- The audit log outlives its session on purpose (no foreign key): who decided what stays on record.
+-- actor is the role; actor_name the person (a named token's name, else the role); client the
+-- program the request declared (X-PIPG-Client).
 CREATE TABLE IF NOT EXISTS audit (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
     time REAL NOT NULL,
@@ -132,9 +141,32 @@ CREATE TABLE IF NOT EXISTS audit (
     action TEXT NOT NULL,
     plane TEXT,
     registration_id TEXT,
-    details TEXT NOT NULL DEFAULT '{}'
+    details TEXT NOT NULL DEFAULT '{}',
+    actor_name TEXT,
+    client TEXT
 );
 CREATE INDEX IF NOT EXISTS audit_session ON audit(session_id, id);
+-- Tokens issued to a person (a name and a role) for one session, besides the session's own two.
+CREATE TABLE IF NOT EXISTS tokens (
+    id TEXT PRIMARY KEY,
+    session_id TEXT NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+    token_sha256 TEXT NOT NULL UNIQUE,
+    role TEXT NOT NULL CHECK (role IN ('headset', 'expert')),
+    name TEXT NOT NULL,
+    created_at REAL NOT NULL,
+    issued_by TEXT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS tokens_session ON tokens(session_id);
+-- What stays of a deleted session besides its audit entries (retention: docs/protocol.md).
+CREATE TABLE IF NOT EXISTS deleted_sessions (
+    id TEXT PRIMARY KEY,
+    label TEXT,
+    created_at REAL NOT NULL,
+    deleted_at REAL NOT NULL,
+    deleted_by_role TEXT NOT NULL,
+    deleted_by_name TEXT NOT NULL,
+    deleted_by_client TEXT
+);
 """
 
 
@@ -150,8 +182,42 @@ def _migrate_2_to_3(db: sqlite3.Connection) -> None:
     db.execute("UPDATE meta SET value='3' WHERE key='schema_version'")
 
 
+def _migrate_3_to_4(db: sqlite3.Connection) -> None:
+    """Schema 3 → 4: audit entries name the person and the client in columns of their own.
+
+    The ``tokens`` and ``deleted_sessions`` tables are new (``_SCHEMA`` creates them). Existing
+    entries were made with the session's own tokens, so their person is their role; their client
+    is copied from ``details.client`` (which stays, as every entry's details do).
+    """
+    db.execute("ALTER TABLE audit ADD COLUMN actor_name TEXT")
+    db.execute("ALTER TABLE audit ADD COLUMN client TEXT")
+    db.execute("UPDATE audit SET actor_name=actor")
+    rows = db.execute("SELECT id, details FROM audit WHERE details LIKE '%\"client\"%'").fetchall()
+    for r in rows:
+        client = json.loads(r["details"]).get("client")
+        if isinstance(client, str):
+            db.execute("UPDATE audit SET client=? WHERE id=?", (client, r["id"]))
+    db.execute("UPDATE meta SET value='4' WHERE key='schema_version'")
+
+
 class StorageError(RuntimeError):
     """The stored state cannot be read or changed as asked (a bug or a broken data directory)."""
+
+
+class StorageFull(StorageError):
+    """The data directory's file system is full or over quota, so nothing was stored (HTTP 507)."""
+
+    def __init__(self, what: str = "nothing was stored"):
+        super().__init__(f"the disk holding the PIPG data is full ({what}); free space, e.g. by deleting "
+                         "finished sessions, and try again")  # fmt: skip
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """Whether ``exc`` says that the file system is full (ENOSPC), or the user's quota is spent (EDQUOT)."""
+    if isinstance(exc, OSError):
+        return exc.errno in (errno.ENOSPC, errno.EDQUOT)
+    # SQLite maps ENOSPC to SQLITE_FULL ("database or disk is full").
+    return isinstance(exc, sqlite3.Error) and getattr(exc, "sqlite_errorcode", None) == sqlite3.SQLITE_FULL
 
 
 def new_id() -> str:
@@ -175,10 +241,57 @@ def _matrix(T: Any) -> list[list[float]]:
 
 
 @dataclass(frozen=True)
+class Actor:
+    """Who did something, as the audit log records it.
+
+    Attributes:
+        role: ``operator``, ``headset``, ``expert`` or ``system``.
+        name: The person: a named token's name; the role itself for a session's own tokens,
+            the operator token and the system (they name no one).
+        client: The program the request declared (``X-PIPG-Client``), or None. Kept apart from
+            ``name`` because the client chooses it: it says which program, never who.
+    """
+
+    role: str
+    name: str
+    client: str | None = None
+
+    @classmethod
+    def of(cls, who: str | Actor, client: str | None = None) -> Actor:
+        """``who`` as an Actor: a bare role goes by its role's name; ``client`` fills in a missing client."""
+        if isinstance(who, Actor):
+            return who if client is None or who.client is not None else replace(who, client=client)
+        return cls(who, who, client)
+
+
+@dataclass(frozen=True)
 class SessionRecord:
     id: str
     created_at: float
     label: str | None
+
+
+@dataclass(frozen=True)
+class NamedTokenRecord:
+    """A token issued to a person for one session (the token itself is never stored, only its SHA-256)."""
+
+    id: str
+    session_id: str
+    role: str
+    name: str
+    created_at: float
+    issued_by: str
+
+
+@dataclass(frozen=True)
+class DeletedSessionRecord:
+    """The tombstone of a deleted session: its audit entries stay under its id (:meth:`Storage.list_audit`)."""
+
+    id: str
+    label: str | None
+    created_at: float
+    deleted_at: float
+    deleted_by: Actor
 
 
 @dataclass(frozen=True)
@@ -293,6 +406,8 @@ class AuditRecord:
     plane: str | None
     registration_id: str | None
     details: Mapping[str, Any]
+    actor_name: str
+    client: str | None
 
 
 @dataclass(frozen=True)
@@ -362,8 +477,18 @@ def _approval(r: sqlite3.Row) -> ApprovalRecord:
 
 def _audit(r: sqlite3.Row) -> AuditRecord:
     return AuditRecord(
-        r["id"], r["time"], r["session_id"], r["actor"], r["action"], r["plane"], r["registration_id"], json.loads(r["details"])
-    )
+        r["id"], r["time"], r["session_id"], r["actor"], r["action"], r["plane"], r["registration_id"],
+        json.loads(r["details"]), r["actor_name"] or r["actor"], r["client"],
+    )  # fmt: skip
+
+
+def _named_token(r: sqlite3.Row) -> NamedTokenRecord:
+    return NamedTokenRecord(r["id"], r["session_id"], r["role"], r["name"], r["created_at"], r["issued_by"])
+
+
+def _deleted_session(r: sqlite3.Row) -> DeletedSessionRecord:
+    return DeletedSessionRecord(r["id"], r["label"], r["created_at"], r["deleted_at"],
+                                Actor(r["deleted_by_role"], r["deleted_by_name"], r["deleted_by_client"]))  # fmt: skip
 
 
 def fsync_file(path: Path) -> None:
@@ -385,8 +510,9 @@ class Storage:
         data_dir: Root directory; created if missing.
     """
 
-    def __init__(self, data_dir: str | os.PathLike[str]):
+    def __init__(self, data_dir: str | os.PathLike[str], *, disk_reserve_bytes: int = 0):
         self.data_dir = Path(data_dir).resolve()
+        self.disk_reserve_bytes = disk_reserve_bytes
         self.data_dir.mkdir(parents=True, exist_ok=True)
         (self.data_dir / "sessions").mkdir(exist_ok=True)
         self.tmp_dir.mkdir(exist_ok=True)
@@ -405,21 +531,25 @@ class Storage:
             row = db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
             if row is None:
                 db.execute("INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
-            elif int(row["value"]) in (1, 2):
+            elif int(row["value"]) in (1, 2, 3):
                 if int(row["value"]) == 1:
                     _migrate_1_to_2(db)
-                _migrate_2_to_3(db)
+                if int(row["value"]) <= 2:
+                    _migrate_2_to_3(db)
+                _migrate_3_to_4(db)
             elif int(row["value"]) != SCHEMA_VERSION:
                 raise StorageError(
                     f"{self.data_dir}: database schema version {row['value']}, this PIPG uses {SCHEMA_VERSION}"
                 )
 
     @classmethod
-    def open(cls, data_dir: str | os.PathLike[str]) -> "Storage":
-        """Open the store as a (re)starting server does: sweep orphans, fail interrupted jobs."""
-        s = cls(data_dir)
+    def open(cls, data_dir: str | os.PathLike[str], *, disk_reserve_bytes: int = 0) -> Storage:
+        """Open the store as a (re)starting server does: sweep orphans, fail interrupted jobs, and set
+        ``disk_reserve_bytes`` aside (:meth:`delete_session` gives them up on a full disk)."""
+        s = cls(data_dir, disk_reserve_bytes=disk_reserve_bytes)
         s.sweep()
         s.fail_interrupted_jobs()
+        s.reserve_space()
         return s
 
     def close(self) -> None:
@@ -447,18 +577,60 @@ class Storage:
         """A fresh, unused path under ``tmp/`` (same file system as the store) for staging a file or directory."""
         return self.tmp_dir / f"{new_id()}{suffix}"
 
+    @property
+    def reserve_path(self) -> Path:
+        return self.data_dir / "reserve"
+
+    def reserve_space(self) -> bool:
+        """(Re)create the reserve file of ``disk_reserve_bytes``; best effort, True if it is in place.
+
+        Random bytes, written and flushed: a sparse, fallocated or zero-filled file reserves
+        nothing on a compressing or copy-on-write file system.
+        """
+        if self.disk_reserve_bytes <= 0:
+            return False
+        with contextlib.suppress(OSError):
+            if self.reserve_path.stat().st_size >= self.disk_reserve_bytes:
+                return True
+        partial = self.data_dir / "reserve.partial"
+        try:
+            with open(partial, "wb") as f:
+                n = self.disk_reserve_bytes
+                f.writelines(os.urandom(min(1 << 20, n - start)) for start in range(0, n, 1 << 20))
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(partial, self.reserve_path)
+            return True
+        except OSError as e:
+            partial.unlink(missing_ok=True)
+            log.warning("cannot set %d bytes aside in %s (%s): on a full disk, deleting a session may fail",
+                        self.disk_reserve_bytes, self.reserve_path, e.strerror or e)  # fmt: skip
+            return False
+
+    def _release_reserve(self) -> None:
+        self.reserve_path.unlink(missing_ok=True)
+
     @contextlib.contextmanager
     def _tx(self) -> Iterator[sqlite3.Connection]:
+        """A write transaction: committed if the block ends normally, rolled back otherwise.
+
+        Raises:
+            StorageFull: the disk is full (in the block or at COMMIT, where WAL mode writes).
+        """
         with self._lock:
             if getattr(self, "_closed", False):
                 raise StorageError("the store is closed")
             self._db.execute("BEGIN IMMEDIATE")
             try:
                 yield self._db
-            except BaseException:
-                self._db.execute("ROLLBACK")
+                self._db.execute("COMMIT")
+            except BaseException as e:
+                # After a failed COMMIT (a full disk) SQLite may have rolled back already, or not.
+                if self._db.in_transaction:
+                    self._db.execute("ROLLBACK")
+                if is_disk_full(e):
+                    raise StorageFull() from e
                 raise
-            self._db.execute("COMMIT")
 
     @contextlib.contextmanager
     def _publishing(self, staged: Path, dest: Path) -> Iterator[sqlite3.Connection]:
@@ -485,13 +657,16 @@ class Storage:
                 raise StorageError("the store is closed")
             return self._db.execute(sql, args).fetchall()
 
-    def _audit_in(self, db: sqlite3.Connection, session_id: str, actor: str, action: str, *,
+    def _audit_in(self, db: sqlite3.Connection, session_id: str, actor: str | Actor, action: str, *,
                   plane: str | None = None, registration_id: str | None = None,
                   details: Mapping[str, Any] | None = None, now: float | None = None) -> None:  # fmt: skip
+        who = Actor.of(actor)
         db.execute(
-            "INSERT INTO audit (time, session_id, actor, action, plane, registration_id, details) VALUES (?,?,?,?,?,?,?)",
-            (now or time.time(), session_id, actor, action, plane, registration_id, _dumps(dict(details or {}))),
-        )
+            "INSERT INTO audit (time, session_id, actor, actor_name, client, action, plane, registration_id, details) "
+            "VALUES (?,?,?,?,?,?,?,?,?)",
+            (now or time.time(), session_id, who.role, who.name, who.client, action, plane, registration_id,
+             _dumps(dict(details or {}))),
+        )  # fmt: skip
 
     # ------------------------------------------------------------------ start-up
 
@@ -528,7 +703,8 @@ class Storage:
 
     # ------------------------------------------------------------------ sessions
 
-    def create_session(self, headset_token_sha256: str, expert_token_sha256: str, label: str | None = None) -> SessionRecord:
+    def create_session(self, headset_token_sha256: str, expert_token_sha256: str, label: str | None = None, *,
+                       created_by: str | Actor = "operator") -> SessionRecord:  # fmt: skip
         """Insert a session with the SHA-256 hex digests of its two tokens (never the tokens)."""
         rec = SessionRecord(new_id(), time.time(), label)
         with self._tx() as db:
@@ -536,7 +712,7 @@ class Storage:
                 "INSERT INTO sessions (id, created_at, label, headset_token_sha256, expert_token_sha256) VALUES (?,?,?,?,?)",
                 (rec.id, rec.created_at, label, headset_token_sha256, expert_token_sha256),
             )
-            self._audit_in(db, rec.id, "operator", "session_created", now=rec.created_at)
+            self._audit_in(db, rec.id, created_by, "session_created", now=rec.created_at)
         return rec
 
     def get_session(self, session_id: str) -> SessionRecord | None:
@@ -554,28 +730,87 @@ class Storage:
         return {"headset": rows[0][0], "expert": rows[0][1]}
 
     def find_token(self, token_sha256: str) -> tuple[str, str] | None:
-        """``(session_id, role)`` owning a token digest, or None."""
+        """``(session_id, role)`` owning a token digest (a session's own or a named one), or None."""
         rows = self._query(
             "SELECT id, CASE WHEN headset_token_sha256=? THEN 'headset' ELSE 'expert' END FROM sessions "
-            "WHERE headset_token_sha256=? OR expert_token_sha256=?",
-            (token_sha256, token_sha256, token_sha256),
+            "WHERE headset_token_sha256=? OR expert_token_sha256=? "
+            "UNION ALL SELECT session_id, role FROM tokens WHERE token_sha256=?",
+            (token_sha256, token_sha256, token_sha256, token_sha256),
         )
         return (rows[0][0], rows[0][1]) if rows else None
 
-    def delete_session(self, session_id: str, actor: str) -> bool:
-        """Delete a session's rows and files; the audit log keeps a ``session_deleted`` entry."""
+    def issue_token(self, session_id: str, token_sha256: str, role: str, name: str,
+                    issued_by: str | Actor) -> NamedTokenRecord:  # fmt: skip
+        """Store a token issued to the person ``name`` (by its SHA-256 digest) and audit the issue.
+
+        The caller validates ``name``; ``role`` must be a session role.
+
+        Raises:
+            KeyError: no such session.
+            ValueError: ``role`` is not ``headset`` or ``expert``.
+        """
+        if role not in ROLES:
+            raise ValueError(f"a token's role is one of {', '.join(ROLES)}, not {role!r}")
+        issuer = Actor.of(issued_by)
+        rec = NamedTokenRecord(new_id(), session_id, role, name, time.time(), issuer.name)
         with self._tx() as db:
-            cur = db.execute("DELETE FROM sessions WHERE id=?", (session_id,))
-            if cur.rowcount == 0:
-                return False
-            self._audit_in(db, session_id, actor, "session_deleted")
+            if db.execute("SELECT 1 FROM sessions WHERE id=?", (session_id,)).fetchone() is None:
+                raise KeyError(f"no session {session_id}")
+            db.execute("INSERT INTO tokens VALUES (?,?,?,?,?,?,?)",
+                       (rec.id, session_id, token_sha256, role, name, rec.created_at, issuer.name))  # fmt: skip
+            self._audit_in(db, session_id, issuer, "token_issued", now=rec.created_at,
+                           details={"token_id": rec.id, "name": name, "role": role})  # fmt: skip
+        return rec
+
+    def find_named_token(self, token_sha256: str) -> NamedTokenRecord | None:
+        """The named token with this digest, or None (a session's own token is not a named one)."""
+        rows = self._query("SELECT * FROM tokens WHERE token_sha256=?", (token_sha256,))
+        return _named_token(rows[0]) if rows else None
+
+    def list_named_tokens(self, session_id: str) -> list[NamedTokenRecord]:
+        return [_named_token(r) for r in self._query("SELECT * FROM tokens WHERE session_id=? ORDER BY created_at", (session_id,))]
+
+    def delete_session(self, session_id: str, actor: str | Actor) -> bool:
+        """Delete a session's rows and files, keeping its tombstone and audit entries.
+
+        The tombstone (:meth:`get_deleted_session`) records the label, the creation time, when
+        and by whom the session was deleted; the audit log keeps every entry and a
+        ``session_deleted`` one. Its named tokens go with it (they stop working).
+        """
+        who = Actor.of(actor)
+        now = time.time()
+        # Deleting must work on a full disk, since it is how space is freed; but SQLite needs room
+        # in its write-ahead log even to delete. Each failure frees more: the reserve, then the
+        # session's own files (the caller wants them gone; its rows follow on the retry).
+        steps = (lambda: None, self._release_reserve, lambda: self._remove_session_files(session_id))
+        for attempt, free_space in enumerate(steps):
+            free_space()
+            try:
+                with self._tx() as db:
+                    row = db.execute("SELECT * FROM sessions WHERE id=?", (session_id,)).fetchone()
+                    if row is None:
+                        return False
+                    db.execute("DELETE FROM sessions WHERE id=?", (session_id,))
+                    db.execute("INSERT INTO deleted_sessions VALUES (?,?,?,?,?,?,?)",
+                               (session_id, row["label"], row["created_at"], now, who.role, who.name, who.client))  # fmt: skip
+                    self._audit_in(db, session_id, who, "session_deleted", now=now,
+                                   details={"label": row["label"], "created_at": row["created_at"]})  # fmt: skip
+                break
+            except StorageFull:
+                log.warning("deleting session %s: the disk is full (attempt %d of %d)", session_id, attempt + 1, len(steps))
+                if attempt == len(steps) - 1:
+                    raise StorageFull("the session's files are deleted but its record is not; delete it again") from None
+        self._remove_session_files(session_id)
+        self.reserve_space()
+        return True
+
+    def _remove_session_files(self, session_id: str) -> None:
         sdir = self.session_dir(session_id)
         if sdir.exists():
             # Rename first so that a crash mid-delete leaves only a staging leftover, swept at start.
             trash = self.staging_path(".deleted")
             os.replace(sdir, trash)
             shutil.rmtree(trash, ignore_errors=True)
-        return True
 
     # ------------------------------------------------------------------ captures
 
@@ -652,7 +887,7 @@ class Storage:
 
     def store_registration(self, session_id: str, capture_id: str, job_id: str | None, staged_dir: Path,
                            summary: Mapping[str, Any], targets: Sequence[Mapping[str, Any]], *,
-                           requested_by: str | None = None, client: str | None = None) -> RegistrationRecord:  # fmt: skip
+                           requested_by: str | Actor | None = None, client: str | None = None) -> RegistrationRecord:  # fmt: skip
         """Move a staged result directory into the session and insert the registration and
         its proposed targets in one transaction.
 
@@ -661,8 +896,10 @@ class Storage:
             summary: A small JSON summary for listings (posture, timings...).
             targets: Entries of targets.json: each with ``plane`` and ``T_world_probe`` (4x4);
                 the other keys are kept as the target's details.
-            requested_by, client: Who asked for the registration (role, ``X-PIPG-Client``), for the audit log.
+            requested_by, client: Who asked for the registration (a role or the person, ``X-PIPG-Client``),
+                for the audit log.
         """
+        requester = None if requested_by is None else Actor.of(requested_by, client)
         rid = new_id()
         dest = self.session_dir(session_id) / "registrations" / rid
         rel = dest.relative_to(self.data_dir).as_posix()
@@ -679,7 +916,9 @@ class Storage:
             db.executemany("INSERT INTO targets VALUES (?,?,?,?,?,?)", rows)
             self._audit_in(db, session_id, "system", "registration_stored", registration_id=rid,
                            details={"capture_id": capture_id, "job_id": job_id, "targets": len(rows),
-                                    "requested_by": requested_by, "client": client}, now=now)  # fmt: skip
+                                    "requested_by": requester.role if requester else None,
+                                    "requested_by_name": requester.name if requester else None,
+                                    "client": requester.client if requester else client}, now=now)  # fmt: skip
         rec = self.get_registration(rid)
         assert rec is not None
         return rec
@@ -720,7 +959,7 @@ class Storage:
         ).fetchone()
         return _approval(r) if r else None
 
-    def approve_target(self, registration_id: str, plane: str, actor: str, T_world_probe: Any | None = None,
+    def approve_target(self, registration_id: str, plane: str, actor: str | Actor, T_world_probe: Any | None = None,
                        client: str | None = None, *, override_reason: str | None = None,
                        quality_reasons: Sequence[str] = ()) -> ApproveOutcome:  # fmt: skip
         """Approve a plane's target, idempotently, and audit it.
@@ -731,9 +970,11 @@ class Storage:
         registration of the session (whose target goes back to ``proposed``).
 
         Args:
+            actor: Who decides: the person (:class:`Actor`) or a bare role.
             T_world_probe: Optional adjusted (4,4) pose; None approves the proposed pose.
                 The caller validates that it is rigid.
-            client: The deciding program (``X-PIPG-Client``), recorded in the audit entry.
+            client: The deciding program (``X-PIPG-Client``) where ``actor`` does not say, recorded in
+                the audit entry.
             override_reason: The expert's reason for approving although the registration's
                 quality check failed (the caller decides that an override is needed); stored
                 with the approval and audited with ``quality_reasons``, the failed checks.
@@ -745,6 +986,7 @@ class Storage:
         Raises:
             KeyError: no such registration or plane.
         """
+        who = Actor.of(actor, client)
         now = time.time()
         with self._tx() as db:
             t, session_id = self._target_row_in(db, registration_id, plane)
@@ -759,7 +1001,7 @@ class Storage:
             db.execute(
                 "INSERT INTO approvals (id, session_id, registration_id, plane, T_world_probe, adjusted, decided_by, "
                 "decided_at, override_reason) VALUES (?,?,?,?,?,?,?,?,?)",
-                (aid, session_id, registration_id, plane, _dumps(pose), int(adjusted), actor, now, override_reason),
+                (aid, session_id, registration_id, plane, _dumps(pose), int(adjusted), who.role, now, override_reason),
             )
             if active is not None:
                 db.execute("UPDATE approvals SET superseded_by=? WHERE id=?", (aid, active.id))
@@ -768,12 +1010,12 @@ class Storage:
                                (now, active.registration_id, plane))  # fmt: skip
             db.execute("UPDATE targets SET state='approved', updated_at=? WHERE registration_id=? AND plane=?",
                        (now, registration_id, plane))  # fmt: skip
-            self._audit_in(db, session_id, actor, "approve", plane=plane, registration_id=registration_id,
+            self._audit_in(db, session_id, who, "approve", plane=plane, registration_id=registration_id,
                            details={"approval_id": aid, "adjusted": adjusted, "T_world_probe": pose,
                                     "proposed_T_world_probe": target.T_world_probe,
                                     "supersedes": active.id if active else None,
                                     "supersedes_registration_id": active.registration_id if active else None,
-                                    "client": client, "override": override_reason is not None,
+                                    "client": who.client, "override": override_reason is not None,
                                     **({"override_reason": override_reason, "quality_reasons": list(quality_reasons)}
                                        if override_reason is not None else {})},
                            now=now)  # fmt: skip
@@ -783,13 +1025,16 @@ class Storage:
                 superseded = _approval(db.execute("SELECT * FROM approvals WHERE id=?", (active.id,)).fetchone())
             return ApproveOutcome(approval, True, superseded)
 
-    def reject_target(self, registration_id: str, plane: str, actor: str, reason: str | None = None,
+    def reject_target(self, registration_id: str, plane: str, actor: str | Actor, reason: str | None = None,
                       client: str | None = None) -> RejectOutcome:  # fmt: skip
         """Reject a plane's target, withdrawing its active approval if there is one; idempotent and audited.
+
+        ``actor`` and ``client`` are as for :meth:`approve_target`.
 
         Raises:
             KeyError: no such registration or plane.
         """
+        who = Actor.of(actor, client)
         now = time.time()
         with self._tx() as db:
             t, session_id = self._target_row_in(db, registration_id, plane)
@@ -802,9 +1047,9 @@ class Storage:
                 db.execute("UPDATE approvals SET withdrawn_at=? WHERE id=?", (now, active.id))
             db.execute("UPDATE targets SET state='rejected', updated_at=? WHERE registration_id=? AND plane=?",
                        (now, registration_id, plane))  # fmt: skip
-            self._audit_in(db, session_id, actor, "reject", plane=plane, registration_id=registration_id,
+            self._audit_in(db, session_id, who, "reject", plane=plane, registration_id=registration_id,
                            details={"reason": reason, "T_world_probe": json.loads(t["T_world_probe"]),
-                                    "withdrawn_approval_id": active.id if active else None, "client": client},
+                                    "withdrawn_approval_id": active.id if active else None, "client": who.client},
                            now=now)  # fmt: skip
             target = _target(db.execute("SELECT * FROM targets WHERE registration_id=? AND plane=?",
                                         (registration_id, plane)).fetchone())  # fmt: skip
@@ -853,7 +1098,7 @@ class Storage:
 
     # ------------------------------------------------------------------ audit
 
-    def audit(self, session_id: str, actor: str, action: str, *, plane: str | None = None,
+    def audit(self, session_id: str, actor: str | Actor, action: str, *, plane: str | None = None,
               registration_id: str | None = None, details: Mapping[str, Any] | None = None) -> None:  # fmt: skip
         """Append an audit entry on its own (decisions made here audit themselves)."""
         with self._tx() as db:
@@ -861,6 +1106,17 @@ class Storage:
 
     def list_audit(self, session_id: str) -> list[AuditRecord]:
         return [_audit(r) for r in self._query("SELECT * FROM audit WHERE session_id=? ORDER BY id", (session_id,))]
+
+    # ------------------------------------------------------------------ retention
+
+    def get_deleted_session(self, session_id: str) -> DeletedSessionRecord | None:
+        """A deleted session's tombstone (its audit: :meth:`list_audit`), or None."""
+        rows = self._query("SELECT * FROM deleted_sessions WHERE id=?", (session_id,))
+        return _deleted_session(rows[0]) if rows else None
+
+    def list_deleted_sessions(self) -> list[DeletedSessionRecord]:
+        """Every tombstone, in the order the sessions were deleted."""
+        return [_deleted_session(r) for r in self._query("SELECT * FROM deleted_sessions ORDER BY deleted_at")]
 
 
 def _remove(p: Path) -> None:

@@ -107,6 +107,17 @@ class BackendClient:
         """The raw session document (headset pose, video statistics...)."""
         return self._json("GET", self._s)
 
+    def issue_token(self, name: str, role: str = "expert") -> dict[str, Any]:
+        """``POST .../tokens``: a token of ``role`` for the person ``name``, issued with this client's token.
+
+        Only the session's own expert token issues (on a server without an operator token); the
+        audit log then records everything the new token does under ``name``.
+
+        Returns:
+            ``{"id", "session_id", "name", "role", "token", "created_at"}``; the token is shown only here.
+        """
+        return self._json("POST", f"{self._s}/tokens", json={"name": name, "role": role})
+
     # ------------------------------------------------------------------ targets and decisions
 
     def targets(self, registration_id: str | None = None) -> tuple[str | None, list[TargetState]]:

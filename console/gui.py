@@ -161,7 +161,8 @@ class SessionGui:
         """Show the session's state: headset link, videos, the latest registration job."""
         with self._lock:
             self.header.content = self._header_html(status.session_id, status.simulation)
-            head = "connected" if status.headset_connected else "not connected"
+            head = ("connected" if status.headset_connected
+                    else "connection lost — approvals are queued" if status.headset_lost else "not connected")  # fmt: skip
             fps = ", ".join(f"{k} {v:.0f} fps" for k, v in sorted(status.video_fps.items()))
             lines = [f"**Headset:** {head}" + (f" ({fps})" if fps and status.headset_connected else "")]
             job = job or status.latest_job

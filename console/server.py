@@ -1,7 +1,8 @@
 """One session's console: a viser server kept in step with the backend.
 
-:class:`ConsoleServer` starts a viser server (its own port; the expert page embeds
-it), builds the :class:`~console.scene.SessionScene` and the
+:class:`ConsoleServer` starts a viser server (on loopback only: viser checks no
+credential, so the service proxies it behind the expert's, see :mod:`backend.scenes`;
+the expert page embeds it through that proxy), builds the :class:`~console.scene.SessionScene` and the
 :class:`~console.gui.SessionGui`, and runs a poller thread that asks the backend
 (:class:`~console.client.BackendClient`) for the session, its captures,
 registrations and target decisions, and follows a running registration job's
@@ -38,22 +39,14 @@ log = logging.getLogger(__name__)
 CaptureLoader = Callable[[str], Capture]
 
 
-def exposure_warning(host: str, port: int) -> str | None:
-    """The warning for a console listening on ``host`` beyond this machine, or None for loopback.
-
-    viser asks for no token: whoever reaches its port acts with the session's expert token
-    (approves and rejects targets that the headset then shows).
-    """
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` is a loopback address (a host name may resolve to any interface: not loopback)."""
     if host == "localhost":
-        return None
+        return True
     try:
-        if ipaddress.ip_address(host).is_loopback:
-            return None
-    except ValueError:  # a host name: it may resolve to any interface
-        pass
-    return (f"the 3D console listens on {host}:{port} and needs no token: anyone who can reach that port can "
-            "approve and reject targets as the session's expert; listen on 127.0.0.1 (the default) or firewall "
-            "the port")  # fmt: skip
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 class ConsoleServer:
@@ -61,12 +54,18 @@ class ConsoleServer:
 
     Args:
         client: The backend client (the session and its expert token).
-        host: Address viser listens on.
+        host: The loopback address viser listens on. viser asks for no credential and its panel
+            acts with the session's expert token, so it must not be reachable from other
+            machines: the service proxies it (``/api/sessions/{id}/scene/...``) behind the
+            expert's credential.
         port: viser's port (0: any free one; a busy port moves to the next free one).
         poll_interval: Seconds between polls of the backend.
         capture_loader: ``capture_id -> Capture``; default downloads the capture's .zip
             from the service (``GET /api/sessions/{id}/captures/{capture_id}``). Without a
             capture the scene shows the registration only (no points, no cameras).
+
+    Raises:
+        ValueError: ``host`` is not a loopback address.
 
     Attributes:
         scene: The session's scene.
@@ -78,6 +77,10 @@ class ConsoleServer:
 
     def __init__(self, client: BackendClient, *, host: str = "127.0.0.1", port: int = 8081, poll_interval: float = 1.0,
                  capture_loader: CaptureLoader | None = None):  # fmt: skip
+        if not is_loopback(host):
+            raise ValueError(f"the 3D console listens on loopback only, not on {host!r}: viser checks no credential "
+                             "and acts as the session's expert; the service proxies it behind the expert's "
+                             "credential (docs/console.md)")  # fmt: skip
         self.client = client
         self.host, self._port = host, port
         self.poll_interval = poll_interval
@@ -109,8 +112,6 @@ class ConsoleServer:
         self.scene = SessionScene(self.viser.scene)
         self.gui = SessionGui(self.viser, self.scene, self)
         self.viser.on_client_connect(self._on_client)
-        if (warning := exposure_warning(self.host, self.port)) is not None:
-            log.warning("%s", warning)
         self.refresh_safely()
         self._poller = threading.Thread(target=self._poll, name="pipg-console-poll", daemon=True)
         self._poller.start()

@@ -197,6 +197,7 @@ class SessionStatus:
         session_id: The session.
         label: Its label.
         headset_connected: Whether the headset's peer connection is up.
+        headset_lost: Whether its heartbeat stopped (approvals wait for it to reconnect).
         video_fps: Role (``fpv``, ``ultrasound``) -> frames per second the backend receives.
         capture_ids: Captures, oldest first.
         simulation: Whether the latest capture is simulated.
@@ -210,6 +211,7 @@ class SessionStatus:
     session_id: str
     label: str | None = None
     headset_connected: bool = False
+    headset_lost: bool = False
     video_fps: Mapping[str, float] = field(default_factory=dict)
     capture_ids: Sequence[str] = ()
     simulation: bool = False
@@ -241,6 +243,7 @@ class SessionStatus:
             session_id=str(d["id"]),
             label=d.get("label"),
             headset_connected=bool(headset.get("connected", False)),
+            headset_lost=not headset.get("connected", False) and headset.get("connection_state") == "lost",
             video_fps={str(k): float(v.get("fps") or 0.0) for k, v in video.items() if isinstance(v, Mapping)},
             capture_ids=tuple(str(c["id"]) for c in captures),
             simulation=bool(captures[-1].get("simulation", False)) if captures else False,
@@ -261,6 +264,9 @@ class AuditEntry:
     action: str
     plane: str | None = None
     details: Mapping[str, Any] = field(default_factory=dict)
+    #: The person (a named token's name; the role for a session's own token) and the declared client program.
+    actor_name: str = ""
+    client: str | None = None
 
     @staticmethod
     def from_json(d: Mapping[str, Any]) -> AuditEntry:
@@ -270,4 +276,6 @@ class AuditEntry:
             action=str(d.get("action", "")),
             plane=d.get("plane"),
             details=dict(d.get("details") or {}),
+            actor_name=str(d.get("actor_name") or d.get("actor", "")),  # a service from before named tokens: the role
+            client=d.get("client"),
         )

@@ -19,14 +19,13 @@ into place, so a failure never leaves a half-written capture behind.
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import os
 import shutil
 import tempfile
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -38,6 +37,16 @@ from scipy.spatial import cKDTree
 from pipeline.errors import CaptureError
 from pipeline.geometry import ORTHONORMAL_TOL, rotation_error
 from pipeline.postures import POSTURES
+from pipeline.unpack import (
+    DirectoryReadLimit,
+    NpzArchive,
+    UnpackBudget,
+    image_size,
+    index_zip,
+    parse_json,
+    read_file,
+    read_member,
+)
 
 FORMAT_NAME = "pipg-capture"
 FORMAT_VERSION = 1
@@ -51,7 +60,25 @@ MAX_SCENE_EXTENT_M = 30.0
 
 @dataclass(frozen=True)
 class CaptureLimits:
-    """Upper bounds a capture must respect; they protect the service from huge uploads."""
+    """Upper bounds a capture must respect; they protect the service from huge uploads.
+
+    Loading checks each of them against what the files *declare* (zip entries, .npy
+    headers, image headers) before inflating anything, so a decompression bomb is refused
+    in milliseconds (pipeline.unpack).
+
+    Attributes:
+        max_image_pixels: Per view, read from the PNG/JPEG header before decoding.
+        max_unpacked_bytes: Everything loading materialises: the members read, the
+            arrays, the decoded pixels.
+        max_compression_ratio: Unpacked bytes per stored byte, for a zip member and for
+            the capture as a whole, once over ``ratio_exempt_bytes``. Real views and
+            clouds compress 1.2 to 10 times; zeros, a thousand.
+        ratio_exempt_bytes: Up to this many unpacked bytes any ratio is accepted.
+        max_manifest_bytes: Size of ``manifest.json`` (a 64-view manifest is ~60 kB).
+        max_manifest_depth: Nesting of ``manifest.json`` (the format itself needs 5 levels).
+        max_zip_directory_bytes: Size of a zip's central directory, which is parsed whole
+            on opening: ~4000 entries, where a capture has a few hundred at most.
+    """
 
     max_views: int = 64
     max_points: int = 2_000_000
@@ -59,6 +86,11 @@ class CaptureLimits:
     max_image_pixels: int = 4096 * 4096
     max_unpacked_bytes: int = 2 * 1024**3
     max_sensor_origins: int = 10_000
+    max_compression_ratio: float = 100.0
+    ratio_exempt_bytes: int = 32 * 1024**2
+    max_manifest_bytes: int = 1024**2
+    max_manifest_depth: int = 32
+    max_zip_directory_bytes: int = 256 * 1024
 
 
 @dataclass(frozen=True, eq=False)
@@ -331,62 +363,107 @@ def validate_capture(capture: Capture, limits: CaptureLimits = CaptureLimits()) 
 
 
 class _Source:
-    """Read access to a capture directory or .zip, refusing paths that escape it."""
+    """Read access to a capture directory or .zip, refusing paths that escape it.
+
+    Every read is charged to one :class:`~pipeline.unpack.UnpackBudget` for the whole
+    load, at its declared size and before inflating; the zip's entries are all checked
+    (names, sizes, ratios) when it is opened, before anything is read.
+    """
 
     def __init__(self, path: Path, limits: CaptureLimits):
         self.path = path
+        self._file: DirectoryReadLimit | None = None
         self._zip: zipfile.ZipFile | None = None
+        self._entries: dict[str, zipfile.ZipInfo] = {}
         self._prefix = ""
+        self.budget = UnpackBudget(limits.max_unpacked_bytes, limits.max_compression_ratio, limits.ratio_exempt_bytes)
         if path.is_dir():
             return
         if not path.exists():
             raise CaptureError(f"{path}: no such capture (expected a directory or a .zip)")
         try:
-            self._zip = zipfile.ZipFile(path)
+            raw = open(path, "rb")  # noqa: SIM115 (held open for the reads; closed by close())
+            self._file = DirectoryReadLimit(raw, limits.max_zip_directory_bytes, str(path))
+            self.budget.archive_bytes = path.stat().st_size
+            self._zip = zipfile.ZipFile(self._file)
+            self._file.limit = None
         except (zipfile.BadZipFile, OSError) as e:
+            self.close()
             raise CaptureError(f"{path}: not a readable capture directory or .zip ({e})") from None
-        infos = self._zip.infolist()
-        total = 0
-        for info in infos:
-            name = PurePosixPath(info.filename)
-            if name.is_absolute() or ".." in name.parts or "\\" in info.filename or ":" in info.filename:
-                raise CaptureError(f"{path}: zip entry {info.filename!r} escapes the capture directory")
-            total += info.file_size
-        if total > limits.max_unpacked_bytes:
-            raise CaptureError(f"{path}: unpacks to {total} bytes; the limit is {limits.max_unpacked_bytes}")
-        names = {i.filename for i in infos}
-        if MANIFEST not in names:
+        except CaptureError:
+            self.close()
+            raise
+        try:
+            self._entries = index_zip(
+                self._zip, str(path), max_bytes=limits.max_unpacked_bytes,
+                max_ratio=limits.max_compression_ratio, exempt_bytes=limits.ratio_exempt_bytes,
+            )  # fmt: skip
+        except CaptureError:
+            self.close()
+            raise
+        if MANIFEST not in self._entries:
             # Accept a zip of the directory itself: one top folder holding the manifest.
-            tops = {PurePosixPath(n).parts[0] for n in names if n}
-            if len(tops) == 1 and f"{next(iter(tops))}/{MANIFEST}" in names:
+            tops = {parts[0] for parts in (PurePosixPath(n).parts for n in self._entries) if parts}
+            if len(tops) == 1 and f"{next(iter(tops))}/{MANIFEST}" in self._entries:
                 self._prefix = next(iter(tops)) + "/"
 
-    def read(self, rel: str) -> bytes:
+    def read(self, rel: str, max_bytes: int | None = None) -> bytes:
+        """The bytes of ``rel``; with ``max_bytes``, a larger file is refused before it is read."""
         p = PurePosixPath(rel)
         if p.is_absolute() or ".." in p.parts:
             raise CaptureError(f"manifest refers to {rel!r}, which escapes the capture directory")
         try:
-            if self._zip is not None:
-                return self._zip.read(self._prefix + str(p))
-            return (self.path / p).read_bytes()
-        except (KeyError, FileNotFoundError):
+            if self._zip is None:
+                return read_file(self.path / p, self.budget, rel, max_bytes)
+            info = self._entries.get(self._prefix + str(p))
+            if info is None or info.is_dir():
+                raise CaptureError(f"{rel}: file is missing from the capture")
+            return read_member(self._zip, info, self.budget, rel, max_bytes)
+        except FileNotFoundError:
             raise CaptureError(f"{rel}: file is missing from the capture") from None
-        except (OSError, zipfile.BadZipFile) as e:
+        except OSError as e:
             raise CaptureError(f"{rel}: unreadable ({e})") from None
 
     def close(self) -> None:
         if self._zip is not None:
             self._zip.close()
+        if self._file is not None:
+            self._file.close()
 
 
-def _load_npz(src: _Source, rel: str) -> dict[str, np.ndarray]:
+#: Arrays of positions or directions, where float16 is refused: its steps are 1 mm at 1 m
+#: and 2 mm at 2 m; only the header still shows it once the loader has converted points.
+_GEOMETRY_ARRAYS = frozenset({"points", "normals", "sensor_origins", "vertices", "joints"})
+_POINTCLOUD_ARRAYS = ("points", "normals", "colors", "confidence", "sensor_origins", "sensor_index")
+
+
+def _load_npz(
+    src: _Source, rel: str, limits: CaptureLimits, rows: Mapping[str, tuple[int, str]],
+    keys: Collection[str] | None = None,
+) -> dict[str, np.ndarray]:  # fmt: skip
+    """The arrays ``keys`` (all when None) of the .npz ``rel``.
+
+    Every array's header is checked (dtype, rows) and their bytes are charged to the
+    budget together, before any array is read: an npz declaring gigabytes costs nothing.
+
+    Args:
+        rows: Per array name, the most rows (first dimension) and what a row is called.
+    """
+    archive = NpzArchive(src.read(rel), rel)
     try:
-        with np.load(io.BytesIO(src.read(rel)), allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except CaptureError:
-        raise
-    except Exception as e:  # numpy raises many types for a corrupt file
-        raise CaptureError(f"{rel}: not a readable .npz file ({e})") from None
+        headers = [h for key, h in archive.headers.items() if keys is None or key in keys]
+        for h in headers:
+            if h.key in _GEOMETRY_ARRAYS and h.dtype == np.float16:
+                raise CaptureError(
+                    f"{rel}: {h.key!r} is float16, which resolves only 1 mm at 1 m and 2 mm at 2 m; store it as float32"
+                )
+            limit, unit = rows.get(h.key, (None, ""))
+            if limit is not None and h.rows > limit:
+                raise CaptureError(f"{rel}: {h.key!r} has {h.rows} {unit}; the limit is {limit}")
+        src.budget.charge(rel, sum(h.nbytes for h in headers))
+        return {h.key: archive.load(h.key) for h in headers}
+    finally:
+        archive.close()
 
 
 def _as_matrix(name: str, value: Any, shape: tuple[int, int]) -> np.ndarray:
@@ -432,11 +509,31 @@ def load_capture(path: str | os.PathLike[str], limits: CaptureLimits = CaptureLi
         src.close()
 
 
+def _decode_view(src: _Source, rel: str, limits: CaptureLimits, expected: tuple[int | None, int | None] | None,
+                 where: str) -> np.ndarray:  # fmt: skip
+    """The (H,W,3) RGB pixels of the view image ``rel``, its size checked from the header first.
+
+    The pixel limit, the manifest's width and height and the budget are all checked
+    before decoding: a 3.5 MB PNG can declare 20000x20000 pixels (1.2 GB decoded).
+    EXIF orientation is ignored: ``K`` is for the image exactly as stored.
+    """
+    data = src.read(rel)
+    width, height = image_size(data, rel)
+    if width * height > limits.max_image_pixels:
+        raise CaptureError(f"{rel}: image of {width}x{height} exceeds {limits.max_image_pixels} pixels")
+    if expected is not None and expected != (width, height):
+        raise CaptureError(f"{where}: manifest says {expected[0]}x{expected[1]} but {rel} is {width}x{height}")
+    src.budget.charge(f"{rel} (decoded)", width * height * 3)
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    if bgr is None:
+        raise CaptureError(f"{rel}: not a readable image")
+    if bgr.shape[:2] != (height, width):
+        raise CaptureError(f"{rel}: decodes to {bgr.shape[1]}x{bgr.shape[0]} pixels, but its header says {width}x{height}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
 def _load(src: _Source, limits: CaptureLimits) -> Capture:
-    try:
-        manifest = json.loads(src.read(MANIFEST))
-    except json.JSONDecodeError as e:
-        raise CaptureError(f"{MANIFEST}: not valid JSON ({e})") from None
+    manifest = parse_json(src.read(MANIFEST, limits.max_manifest_bytes), MANIFEST, max_depth=limits.max_manifest_depth)
     if not isinstance(manifest, dict):
         raise CaptureError(f"{MANIFEST}: expected a JSON object")
     if manifest.get("format") != FORMAT_NAME:
@@ -456,17 +553,11 @@ def _load(src: _Source, limits: CaptureLimits) -> Capture:
             raise CaptureError(f"{where}: expected an object")
         vid = str(_require(vj, "id", where))
         rel = str(_require(vj, "image", where))
-        buf = np.frombuffer(src.read(rel), dtype=np.uint8)
-        bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
-        if bgr is None:
-            raise CaptureError(f"{rel}: not a readable image")
-        image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         w, h = vj.get("width"), vj.get("height")
         for key, value in (("width", w), ("height", h)):
             if value is not None and (not isinstance(value, int) or isinstance(value, bool)):
                 raise CaptureError(f"{where}: {key!r} must be an integer number of pixels, got {value!r}")
-        if (w, h) != (None, None) and (w, h) != (image.shape[1], image.shape[0]):
-            raise CaptureError(f"{where}: manifest says {w}x{h} but {rel} is {image.shape[1]}x{image.shape[0]}")
+        image = _decode_view(src, rel, limits, expected=None if (w, h) == (None, None) else (w, h), where=where)
         views.append(
             CameraView(
                 id=vid,
@@ -478,7 +569,11 @@ def _load(src: _Source, limits: CaptureLimits) -> Capture:
         )
 
     pc_rel = str(_require(manifest, "pointcloud", MANIFEST))
-    pcz = _load_npz(src, pc_rel)
+    point_rows = (limits.max_points, "points")
+    pcz = _load_npz(src, pc_rel, limits, keys=_POINTCLOUD_ARRAYS, rows={
+        "points": point_rows, "normals": point_rows, "colors": point_rows, "confidence": point_rows,
+        "sensor_index": point_rows, "sensor_origins": (limits.max_sensor_origins, "origins"),
+    })  # fmt: skip
     if "points" not in pcz:
         raise CaptureError(f"{pc_rel}: missing the 'points' array")
     pointcloud = PointCloud(
@@ -494,12 +589,15 @@ def _load(src: _Source, limits: CaptureLimits) -> Capture:
     priors_json = manifest.get("priors") or []
     if not isinstance(priors_json, list):
         raise CaptureError(f"{MANIFEST}: 'priors' must be a list")
+    if len(priors_json) > limits.max_views:
+        raise CaptureError(f"capture has {len(priors_json)} priors; the limit is {limits.max_views} (one per view)")
+    vertex_rows = (limits.max_prior_vertices, "vertices")
     for i, pj in enumerate(priors_json):
         where = f"{MANIFEST}: priors[{i}]"
         if not isinstance(pj, dict):
             raise CaptureError(f"{where}: expected an object")
         rel = str(_require(pj, "file", where))
-        z = _load_npz(src, rel)
+        z = _load_npz(src, rel, limits, rows={"vertices": vertex_rows, "part_labels": vertex_rows})
         for key in ("vertices", "faces", "part_labels", "part_names", "joints", "joint_names"):
             if key not in z:
                 raise CaptureError(f"{rel}: missing the {key!r} array")

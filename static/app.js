@@ -1,7 +1,9 @@
 // PIPG expert console (plain JS, no build step).
 //
-// URL: /?session=<id>&token=<expert token>&viser=<port>[&viser_host=<host>]
-// The page embeds the session's viser scene (its own port), plays the headset's
+// URL: /?session=<id>&token=<expert token>
+// The page first checks its token with the service; only then does it embed the
+// session's viser scene (proxied by the service behind a single-use scene ticket,
+// docs/console.md), play the headset's
 // first-person and ultrasound videos relayed by the backend over WebRTC, lists the
 // targets with Approve / Reject, and shows the registration progress and the audit
 // history. Everything goes through the service's REST API with the expert token
@@ -41,8 +43,6 @@ const stored = JSON.parse(sessionStorage.getItem("pipg") || "{}");
 const cfg = {
   session: params.get("session") || stored.session,
   token: params.get("token") || stored.token,
-  viser: params.get("viser") || stored.viser,
-  viserHost: params.get("viser_host") || stored.viserHost || location.hostname,
 };
 if (params.has("token")) {
   sessionStorage.setItem("pipg", JSON.stringify(cfg));
@@ -62,6 +62,7 @@ const state = {
   connecting: false,
   video: { fpv: { frames: 0, fps: 0 }, ultrasound: { frames: 0, fps: 0 } },
   busy: new Set(),
+  sceneStale: false, // the service was unreachable: embed the scene again with a fresh ticket
 };
 // Read by the browser test (tests/console/browser_flow.py).
 window.pipg = state;
@@ -104,11 +105,21 @@ const sessionPath = () => `/api/sessions/${cfg.session}`;
 
 // ------------------------------------------------------------------ scene
 
-function setupScene() {
-  const proto = location.protocol === "https:" ? "wss:" : "ws:";
-  const web = `${location.protocol}//${cfg.viserHost}:${cfg.viser}`;
-  const ws = `${proto}//${cfg.viserHost}:${cfg.viser}`;
-  $("scene").src = `${web}/?websocket=${encodeURIComponent(ws)}&hideViserLogo`;
+// The scene's websocket cannot carry the bearer token: trade it for a single-use ticket
+// (POST .../scene/tickets) and put only the ticket in the URL that the viser client opens.
+// Called only once the token has been accepted, and again after the service was unreachable
+// (the viser client's own reconnection would present its spent ticket).
+async function embedScene() {
+  try {
+    const t = await api(`${sessionPath()}/scene/tickets`, { method: "POST" });
+    const ws = `${location.protocol === "https:" ? "wss:" : "ws:"}//${location.host}${t.websocket}`;
+    $("scene").src = `${t.client}?websocket=${encodeURIComponent(ws)}&hideViserLogo`;
+    $("scene-error").hidden = true;
+    state.sceneStale = false;
+  } catch (e) {
+    $("scene-error").textContent = `The 3D scene is not available (${e.message}).`;
+    $("scene-error").hidden = false;
+  }
 }
 
 // ------------------------------------------------------------------ session, registration
@@ -118,8 +129,10 @@ function renderSession(s) {
   $("session-label").textContent = `session ${s.id.slice(0, 8)}${s.label ? " · " + s.label : ""}`;
   const h = s.headset || {};
   const pill = $("headset-status");
-  pill.textContent = h.connected ? `headset: connected${h.client ? " (" + h.client + ")" : ""}` : "headset: not connected";
-  pill.className = "pill " + (h.connected ? "pill-on" : "pill-off");
+  const lost = !h.connected && h.connection_state === "lost"; // its heartbeat stopped: approvals wait for it
+  pill.textContent = h.connected ? `headset: connected${h.client ? " (" + h.client + ")" : ""}`
+    : lost ? "headset: connection lost — approvals are queued" : "headset: not connected";
+  pill.className = "pill " + (h.connected ? "pill-on" : lost ? "pill-lost" : "pill-off");
   const captures = s.captures || [];
   $("sim-banner").hidden = !(captures.length && captures[captures.length - 1].simulation);
 
@@ -165,10 +178,12 @@ function renderSession(s) {
 async function pollSession() {
   try {
     renderSession(await api(sessionPath()));
+    if (state.sceneStale) embedScene();
   } catch (e) {
     $("headset-status").textContent = "service unreachable";
     $("headset-status").className = "pill pill-off";
-    if (e.status === 401 || e.status === 403) showSetupError(`The service refused the token (${e.message}). Open the URL that pipg demo printed.`);
+    if (e.status === undefined) state.sceneStale = true; // no answer at all: the scene's link dropped too
+    if (e.status === 401 || e.status === 403) showSetupError(`The service refused the token (${escapeHtml(e.message)}). Open the URL that pipg demo printed.`);
   }
 }
 
@@ -320,7 +335,10 @@ function renderAudit(entries) {
     if (e.action === "reject" && d.reason) extra = `: ${d.reason}`;
     const what = ACTIONS[e.action] || e.action.replace(/_/g, " ");
     const plane = e.plane ? `<b>${escapeHtml(e.plane)}</b> ` : "";
-    const who = d.client ? `${e.actor} (${d.client})` : e.actor;
+    // The person (a named token's holder), their role, and the program they used.
+    const name = e.actor_name && e.actor_name !== e.actor ? `${e.actor_name}, ${e.actor}` : e.actor;
+    const client = e.client || d.client;
+    const who = client ? `${name} (${client})` : name;
     return `<li data-action="${escapeHtml(e.action)}"><time>${t}</time><span>${plane}${escapeHtml(what + extra)} <span class="who">· ${escapeHtml(who)}</span></span></li>`;
   });
   $("audit").innerHTML = items.join("") || '<li class="muted">Nothing yet.</li>';
@@ -414,15 +432,39 @@ function showSetupError(html) {
   el.hidden = false;
 }
 
-function main() {
-  if (!cfg.session || !cfg.token || !cfg.viser) {
-    showSetupError("This page needs <code>?session=…&amp;token=…&amp;viser=…</code>: open the URL that <code>pipg demo</code> printed.");
+// The token is checked first, with a call that only the session's expert token may make (the
+// audit log; the session itself also answers the headset token). Nothing of the session, and no
+// scene, is shown before the service accepts it. Refused: an error, and nothing else. No answer: retry.
+async function validateToken() {
+  for (;;) {
+    try {
+      return await api(`${sessionPath()}/audit`);
+    } catch (e) {
+      if (e.status === undefined || e.status >= 500) {
+        showSetupError(`The service does not answer (${escapeHtml(e.message)}); retrying…`);
+        await new Promise((resolve) => setTimeout(resolve, 2000));
+        continue;
+      }
+      const why = { 401: "unknown token", 403: "this token is not this session's expert token", 404: "no such session" }[e.status] || "refused";
+      showSetupError(`The service refused this page's session or token: ${why} (${escapeHtml(e.message)}). ` +
+        "Open the URL that <code>pipg demo</code> printed.");
+      return null;
+    }
+  }
+}
+
+async function main() {
+  if (!cfg.session || !cfg.token) {
+    showSetupError("This page needs <code>?session=…&amp;token=…</code>: open the URL that <code>pipg demo</code> printed.");
     return;
   }
-  setupScene();
+  const audit = await validateToken();
+  if (audit === null) return;
+  $("setup-error").hidden = true;
+  renderAudit(audit.entries || []);
+  embedScene();
   pollSession();
   pollTargets();
-  pollAudit();
   setInterval(pollSession, POLL_MS);
   setInterval(pollTargets, POLL_MS);
   setInterval(pollAudit, AUDIT_POLL_MS);

@@ -1,7 +1,8 @@
 """``pipg demo``: the whole system on one machine — service, expert console and a simulated headset.
 
 One command starts the PIPG service (uvicorn in a thread), creates a session, starts the
-session's 3D console (a viser server on its own port), and plays a simulated headset
+session's 3D console (a viser server on a loopback port, which the service proxies behind
+the expert's credential: :mod:`backend.scenes`), and plays a simulated headset
 in-process (:func:`backend.headset_sim.run_headset`: a synthetic patient, first-person
 and ultrasound video over WebRTC, the capture upload and the registration request). Once
 the registration is done it prints the expert page's URL; approving a target there makes
@@ -30,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlencode
 
+from backend.exposure import check_exposure
 from pipeline.errors import PipgError
 
 log = logging.getLogger(__name__)
@@ -41,15 +43,20 @@ the expert page. Open it, approve a target, and the simulated headset prints it.
 Everything is a SIMULATION.
 """
 
+#: The person the demo's expert token is issued to (the audit log's ``actor_name``).
+DEMO_EXPERT = "demo expert"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from pipeline.capture import POSTURES
 
     p = sub.add_parser("demo", help="service + expert console + simulated headset: open the printed URL",
                        description=DESCRIPTION)  # fmt: skip
-    p.add_argument("--host", default="127.0.0.1", help="address the service and the console listen on (default 127.0.0.1)")
+    p.add_argument("--host", default="127.0.0.1", help="address the service listens on (default 127.0.0.1)")
     p.add_argument("--port", type=port, default=8000, help="the service's port (default 8000; 0: any free port)")
-    p.add_argument("--viser-port", type=port, default=8081, help="the 3D console's port (default 8081; busy: the next free one)")
+    p.add_argument("--viser-port", type=port, default=8081,
+                   help="the 3D console's port on 127.0.0.1, reached through the service (default 8081; busy: the next "
+                        "free one)")  # fmt: skip
     p.add_argument("--posture", choices=POSTURES, default="supine", help="the synthetic patient's posture")
     p.add_argument("--seed", type=non_negative_int, default=0, help="the same seed gives the same patient")
     p.add_argument("--preset", choices=("small", "default"), default="small",
@@ -59,6 +66,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="WebRTC over 127.0.0.1 (automatic where loopback is the only interface)")  # fmt: skip
     p.add_argument("--exit-after-approvals", type=positive_int, default=None, metavar="N",
                    help="stop once the headset has received N approved targets (scripted runs)")  # fmt: skip
+    p.add_argument("--insecure-open-sessions", action="store_true",
+                   help="listen on a non-loopback --host: the demo's service has no operator token, so anyone who "
+                        "reaches it may create sessions")  # fmt: skip
     p.add_argument("--timeout", type=float, default=None, metavar="S",
                    help="stop after S seconds (exit status 1 if --exit-after-approvals was not reached)")  # fmt: skip
     p.set_defaults(func=run)
@@ -114,8 +124,11 @@ class Demo:
         out: Where progress lines go (the headset's lines are prefixed ``headset |``).
 
     Attributes:
-        url: The expert page's URL (with the session, its expert token and the console port).
-        session_id, expert_token, headset_token: The session.
+        url: The expert page's URL (with the session and its expert token).
+        session_id, headset_token: The session.
+        expert_token: The token the console and the page decide with: issued to the person
+            :data:`DEMO_EXPERT`, so that the audit log names who approved (not only "expert").
+        session_expert_token: The session's own expert token, which issued it.
         console: The :class:`console.server.ConsoleServer`.
         headset_lines: Every line the simulated headset printed.
     """
@@ -130,7 +143,7 @@ class Demo:
         self.server = None
         self.app = None
         self.base_url = ""
-        self.session_id = self.expert_token = self.headset_token = ""
+        self.session_id = self.expert_token = self.headset_token = self.session_expert_token = ""
         self.console = None
         self.headset_lines: list[str] = []
         self.headset_error: BaseException | None = None
@@ -172,7 +185,10 @@ class Demo:
         self.base_url = f"http://{host}:{sock.getsockname()[1]}"
         self.app = create_app(settings)
         # uvicorn installs no signal handlers outside the main thread: Ctrl-C stays ours.
-        self.server = uvicorn.Server(uvicorn.Config(self.app, log_level="warning", lifespan="on", timeout_graceful_shutdown=3))
+        # No per-message deflate: the scene's websocket relays viser's messages (megabytes of points and meshes,
+        # which compress poorly), and viser itself turns compression off for that reason.
+        self.server = uvicorn.Server(uvicorn.Config(self.app, log_level="warning", lifespan="on", timeout_graceful_shutdown=3,
+                                                    ws_per_message_deflate=False))  # fmt: skip
         self._server_thread = threading.Thread(target=self.server.run, kwargs={"sockets": [sock]}, name="pipg-service", daemon=True)
         self._server_thread.start()
         deadline = time.monotonic() + 30
@@ -190,16 +206,23 @@ class Demo:
         if r.status_code != 201:
             raise PipgError(f"the service refused to create a session: HTTP {r.status_code}: {r.text}")
         s = r.json()
-        self.session_id, self.headset_token, self.expert_token = s["id"], s["headset_token"], s["expert_token"]
-        self.say(f"session {self.session_id} created")
+        self.session_id, self.headset_token, self.session_expert_token = s["id"], s["headset_token"], s["expert_token"]
+        from console.client import BackendClient
+
+        with BackendClient(self.base_url, self.session_id, self.session_expert_token, client_name="pipg-demo") as c:
+            self.expert_token = c.issue_token(DEMO_EXPERT)["token"]
+        self.say(f"session {self.session_id} created; expert token issued to {DEMO_EXPERT!r}")
 
     def _start_console(self) -> None:
         from console.client import BackendClient
         from console.server import ConsoleServer
 
         client = BackendClient(self.base_url, self.session_id, self.expert_token)
-        self.console = ConsoleServer(client, host=self.config.host, port=self.config.viser_port).start()
-        self.say(f"3D console (viser) on {self.console.url(_display_host(self.config.host))}")
+        # Loopback only, whatever --host says: the page reaches the scene through the service.
+        self.console = ConsoleServer(client, host="127.0.0.1", port=self.config.viser_port).start()
+        self.app.state.scenes.register(self.session_id, self.console.port, self.console.host)
+        self.say(f"3D console (viser) on {self.console.url()} (loopback only: the page reaches it through the service, "
+                 "with the expert's credential)")
 
     def _start_headset(self) -> None:
         from backend.headset_sim import HeadsetSimConfig, run_headset
@@ -238,9 +261,8 @@ class Demo:
 
     @property
     def url(self) -> str:
-        """The expert page: the service's ``/`` with the session, the expert token and the console port."""
-        q = {"session": self.session_id, "token": self.expert_token, "viser": self.console.port if self.console else ""}
-        return f"{self.base_url}/?{urlencode(q)}"
+        """The expert page: the service's ``/`` with the session and the expert token (the page finds the scene)."""
+        return f"{self.base_url}/?{urlencode({'session': self.session_id, 'token': self.expert_token})}"
 
     def wait_for_registration(self, timeout: float = 600.0) -> str:
         """Block until the console shows a registration; returns its id.
@@ -277,6 +299,8 @@ class Demo:
             self._headset_thread.join(timeout=15)
             self._headset_thread = None
         if self.console is not None:
+            if self.app is not None:
+                self.app.state.scenes.unregister(self.session_id)
             self.console.stop()
             self.console = None
         if self.server is not None and self._server_thread is not None:
@@ -313,6 +337,7 @@ def _stop_on_sigterm() -> None:
 def run(args: argparse.Namespace) -> int:
     if args.exit_after_approvals is not None and args.exit_after_approvals < 1:
         raise PipgError("--exit-after-approvals must be at least 1")
+    check_exposure(args.host, None, args.insecure_open_sessions)  # the demo's service has no operator token
     config = DemoConfig(host=args.host, port=args.port, viser_port=args.viser_port, posture=args.posture, seed=args.seed,
                         preset=args.preset, data_dir=Path(args.data_dir) if args.data_dir else None,
                         loopback=args.loopback)  # fmt: skip

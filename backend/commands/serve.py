@@ -1,12 +1,19 @@
-"""``pipg serve``: run the service (FastAPI under uvicorn)."""
+"""``pipg serve``: run the service (FastAPI under uvicorn).
+
+Bound to an address other hosts can reach, the service refuses to start without an operator
+token: otherwise anyone on the network could create sessions (and so obtain expert tokens that
+approve probe targets). ``--insecure-open-sessions`` starts it anyway, with a warning, for a
+network where that is acceptable.
+"""
 
 from __future__ import annotations
 
 import argparse
 
 from backend.commands.arg_types import port, positive_int
-import ipaddress
 import logging
+
+from backend.exposure import check_exposure
 
 log = logging.getLogger(__name__)
 
@@ -29,24 +36,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--operator-token",
         default=None,
-        help="require this bearer token to create sessions ($PIPG_OPERATOR_TOKEN; default: open)",
+        help="require this bearer token to create sessions ($PIPG_OPERATOR_TOKEN; default: open, allowed only "
+        "on a loopback address)",
+    )
+    p.add_argument(
+        "--insecure-open-sessions",
+        action="store_true",
+        help="serve a non-loopback address without an operator token: anyone who reaches it may create sessions",
     )
     p.set_defaults(func=run)
 
 
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
 def run(args: argparse.Namespace) -> int:
-    import uvicorn
-
-    from backend.app import create_app
     from backend.settings import MIB, Settings
 
     settings = Settings.from_env(
@@ -57,8 +58,11 @@ def run(args: argparse.Namespace) -> int:
         ice_servers=None if args.ice_server is None else tuple(args.ice_server),
         operator_token=args.operator_token,
     )
-    if settings.operator_token is None and not _is_loopback(args.host):
-        log.warning("anyone who can reach %s:%d can create sessions; set --operator-token", args.host, args.port)
+    check_exposure(args.host, settings.operator_token, args.insecure_open_sessions)
+    import uvicorn
+
+    from backend.app import create_app
+
     print(f"PIPG service on http://{args.host}:{args.port} (data in {settings.data_dir.resolve()})", flush=True)
     # A bounded graceful shutdown: open event streams would otherwise hold it up until their job ends.
     uvicorn.run(

@@ -9,10 +9,10 @@ from fastapi.responses import FileResponse
 from backend.auth import Principal, require_role
 from backend.captures import FORM_FIELD, receive_capture
 from backend.context import AppContext, get_context
-from backend.routes import AUTH_ERRORS
+from backend.routes import AUTH_ERRORS, DISK_FULL, ApiRoute
 from backend.schemas import CaptureCreated, CaptureInfo, ErrorResponse
 
-router = APIRouter(tags=["captures"])
+router = APIRouter(tags=["captures"], route_class=ApiRoute)
 
 _BODY = {
     "requestBody": {
@@ -40,23 +40,30 @@ _BODY = {
     summary="Upload a capture (.zip)",
     description=(
         "Validated like `pipg check`; only a valid capture is stored. Errors: 400 empty or malformed body, "
-        "413 larger than the server's limit, 415 wrong content type, 422 not a valid capture (the reason is "
-        "in `detail`). A refused upload leaves nothing behind."
+        "408 no data for 30 s (the connection is closed), 413 larger than the server's limit, 415 wrong content "
+        "type, 422 not a valid capture (the reason is in `detail`), 503 too many uploads at once (retry after "
+        "`Retry-After` seconds), 507 the server's disk is full. A refused upload leaves nothing behind."
     ),
     openapi_extra=_BODY,
     responses={
         **AUTH_ERRORS,
         400: {"model": ErrorResponse},
+        408: {"model": ErrorResponse, "description": "the upload stalled (no data for the read timeout)"},
         413: {"model": ErrorResponse},
         415: {"model": ErrorResponse},
         422: {"model": ErrorResponse},
+        503: {"model": ErrorResponse, "description": "too many uploads at once; retry after `Retry-After` seconds",
+              "headers": {"Retry-After": {"description": "seconds", "schema": {"type": "integer"}}}},
+        **DISK_FULL,
     },
 )
 async def upload_capture(
     session_id: str, request: Request, who: Principal = Depends(require_role("headset")),
     ctx: AppContext = Depends(get_context),
 ) -> CaptureCreated:  # fmt: skip
-    rec = await receive_capture(request, ctx.storage, session_id, ctx.settings.max_upload_bytes)
+    rec = await receive_capture(request, ctx.storage, session_id, ctx.settings.max_upload_bytes,
+                                ctx.settings.capture_limits, read_timeout_s=ctx.settings.upload_read_timeout_s,
+                                slots=request.app.state.upload_slots)
     return CaptureCreated(capture_id=rec.id, capture=CaptureInfo.of(rec))
 
 

@@ -13,10 +13,10 @@ from backend.auth import Principal, client_name, require_role
 from backend.context import AppContext, get_context
 from backend.jobs import JobNotFound
 from backend.registrations import RegistrationOptions, RegistrationRequestError, RegistrationUnavailable
-from backend.routes import AUTH_ERRORS
+from backend.routes import AUTH_ERRORS, DISK_FULL, ApiRoute
 from backend.schemas import ErrorResponse, JobInfo, RegistrationRequest
 
-router = APIRouter(tags=["jobs"])
+router = APIRouter(tags=["jobs"], route_class=ApiRoute)
 
 #: Seconds between SSE keep-alive comments (proxies drop idle streams).
 HEARTBEAT_S = 15.0
@@ -40,9 +40,13 @@ def _job(ctx: AppContext, job_id: str) -> JobInfo:
         "`mode`, `priors` and `preset` and returns it (`job_id`, state `queued`). Follow it with "
         "`GET /api/jobs/{job_id}`, its event stream, or the headset's `job_progress` messages; when it is done "
         "its `result` holds the `registration_id`, and the headset gets `registration_ready`. "
-        "Errors: 404 unknown capture, 409 no capture yet, 422 a bad option, 503 no pipeline in this build."
+        "Errors: 404 unknown capture, 409 no capture yet, 422 a bad option or combination (`rgb_only` needs RGB "
+        "priors: not `priors: pointcloud`, nor a capture without priors; `priors: capture` needs a capture with "
+        "some), 503 no pipeline in this build."
     ),
-    responses={**AUTH_ERRORS, 404: {"model": ErrorResponse}, 409: {"model": ErrorResponse}, 503: {"model": ErrorResponse}},
+    responses={**AUTH_ERRORS, 404: {"model": ErrorResponse}, 409: {"model": ErrorResponse},
+               422: {"model": ErrorResponse, "description": "a bad option, or options this capture cannot satisfy"},
+               503: {"model": ErrorResponse}, **DISK_FULL},  # fmt: skip
 )
 async def start_registration(
     session_id: str, body: RegistrationRequest | None = Body(None), who: Principal = Depends(require_role("any")),
@@ -52,7 +56,7 @@ async def start_registration(
     options = RegistrationOptions(mode=body.mode, priors=body.priors, preset=body.preset)
     try:
         await run_in_threadpool(ctx.registrations.resolve)  # the pipeline's import must not block the loop
-        rec = ctx.registrations.start(session_id, body.capture_id, options, requested_by=who.role, client=client)
+        rec = ctx.registrations.start(session_id, body.capture_id, options, requested_by=who.actor(client), client=client)
     except RegistrationRequestError as e:
         raise HTTPException(e.status, str(e)) from None
     except RegistrationUnavailable as e:

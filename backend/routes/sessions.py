@@ -1,22 +1,32 @@
-"""Sessions: create (operator), inspect (either role), delete (expert)."""
+"""Sessions: create (operator), inspect (either role), delete (expert); named tokens (the issuer);
+the records of deleted sessions (operator)."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Body, Depends, HTTPException, Response
-from fastapi.security import HTTPAuthorizationCredentials
+from dataclasses import replace
+from typing import Annotated, Literal
 
+from fastapi import APIRouter, Body, Depends, HTTPException, Query, Request, Response
+from fastapi.security.utils import get_authorization_scheme_param
+
+from backend import retention
 from backend.auth import (
+    OPERATOR,
     Principal,
-    bearer_scheme,
     check_operator,
+    client_name,
     new_token,
+    require_issuer,
+    require_operator,
     require_role,
     token_digest,
 )
 from backend.context import AppContext, get_context
-from backend.routes import AUTH_ERRORS
+from backend.routes import AUTH_ERRORS, DISK_FULL, ApiRoute, authenticates
 from backend.schemas import (
     CaptureInfo,
+    DeletedSessionInfo,
+    DeletedSessionList,
     ErrorResponse,
     HeadsetInfo,
     JobInfo,
@@ -25,10 +35,31 @@ from backend.schemas import (
     SessionCreate,
     SessionCreated,
     SessionInfo,
+    SessionRecordExport,
+    TokenIssue,
+    TokenIssued,
     VideoTrackInfo,
 )
+from backend.storage import Actor
 
-router = APIRouter(tags=["sessions"])
+router = APIRouter(tags=["sessions"], route_class=ApiRoute)
+
+
+@authenticates
+def operator_if_configured(request: Request) -> None:
+    """A FastAPI dependency: the operator token where the server has one (creation is open otherwise).
+
+    Why not the bearer scheme as a dependency: that would mark the route as needing a token in
+    the OpenAPI schema, which is true only with an operator token (the app marks it then).
+    """
+    scheme, token = get_authorization_scheme_param(request.headers.get("Authorization"))
+    check_operator(request.app.state.settings.operator_token, token if scheme.lower() == "bearer" else None)
+
+
+_OPERATOR_TOKEN_ERRORS = {
+    401: {"model": ErrorResponse, "description": "no operator token, on a server that has one"},
+    403: {"model": ErrorResponse, "description": "a wrong operator token"},
+}
 
 
 @router.post(
@@ -41,24 +72,57 @@ router = APIRouter(tags=["sessions"])
         "here. Needs no token unless the server runs with an operator token (`--operator-token`, "
         "`PIPG_OPERATOR_TOKEN`), in which case send it as the bearer token."
     ),
-    responses=AUTH_ERRORS,
+    responses={**_OPERATOR_TOKEN_ERRORS, **DISK_FULL},
 )
 async def create_session(
+    client: Annotated[str | None, Depends(client_name)],
     body: SessionCreate | None = Body(None),
-    credentials: HTTPAuthorizationCredentials | None = Depends(bearer_scheme),
+    _operator: None = Depends(operator_if_configured),
     ctx: AppContext = Depends(get_context),
 ) -> SessionCreated:
-    check_operator(ctx.settings.operator_token, credentials.credentials if credentials else None)
     headset, expert = new_token(), new_token()
-    rec = ctx.storage.create_session(token_digest(headset), token_digest(expert), body.label if body else None)
+    rec = ctx.storage.create_session(token_digest(headset), token_digest(expert), body.label if body else None,
+                                     created_by=Actor(OPERATOR.role, OPERATOR.name, client))  # fmt: skip
     return SessionCreated(id=rec.id, headset_token=headset, expert_token=expert, created_at=rec.created_at)
+
+
+@router.post(
+    "/api/sessions/{session_id}/tokens",
+    response_model=TokenIssued,
+    status_code=201,
+    summary="Issue a token to a named person (operator, or the session's own expert token)",
+    description=(
+        "Returns a new token with the role `role` (default `expert`) for the person `name`; the token is shown only "
+        "here (the server stores its SHA-256 digest). Everything it does is audited under that name (`actor_name`). "
+        "Issued with the operator token on a server that has one; otherwise with the session's own expert token "
+        "(the credential its creator received). A named token cannot issue tokens (403). Audited as `token_issued`."
+    ),
+    responses={**AUTH_ERRORS, 404: {"model": ErrorResponse, "description": "no such session"}, **DISK_FULL},
+)
+async def issue_token(
+    session_id: str,
+    body: TokenIssue,
+    issuer: Annotated[Actor, Depends(require_issuer)],
+    client: Annotated[str | None, Depends(client_name)],
+    ctx: Annotated[AppContext, Depends(get_context)],
+) -> TokenIssued:
+    token = new_token()
+    try:
+        rec = ctx.storage.issue_token(session_id, token_digest(token), body.role, body.name,
+                                      replace(issuer, client=client))  # fmt: skip
+    except KeyError:  # deleted between the check and here
+        raise HTTPException(404, f"no such session {session_id}") from None
+    return TokenIssued(id=rec.id, session_id=session_id, name=rec.name, role=body.role, token=token,
+                       created_at=rec.created_at)  # fmt: skip
 
 
 def _headset_info(ctx: AppContext, session_id: str) -> tuple[HeadsetInfo, dict[str, VideoTrackInfo]]:
     link = ctx.hub.headset(session_id)
     experts = len(ctx.hub.experts(session_id))
     if link is None:
-        return HeadsetInfo(connected=False, experts=experts), {}
+        lost_at = ctx.hub.lost_at(session_id)
+        return HeadsetInfo(connected=False, connection_state=None if lost_at is None else "lost", lost_at=lost_at,
+                           experts=experts), {}  # fmt: skip
     ch = link.channel
     cam = None if ch.camera_pose is None else PoseInfo(t=ch.camera_pose.t, T=ch.camera_pose.T_world_camera.tolist())
     probe = None if ch.probe_pose is None else PoseInfo(t=ch.probe_pose.t, T=ch.probe_pose.T_world_probe.tolist())
@@ -107,14 +171,70 @@ async def get_session(
     "/api/sessions/{session_id}",
     status_code=204,
     summary="End a session: close its peers, cancel its jobs, delete its data",
-    description="The audit log keeps its entries and records the deletion.",
-    responses=AUTH_ERRORS,
+    description=(
+        "The session's record stays: a tombstone (label, times, who deleted it) and its whole audit log, "
+        "which the operator reads at `GET /api/deleted-sessions/{id}`."
+    ),
+    responses={**AUTH_ERRORS, **DISK_FULL},
 )
 async def delete_session(
-    session_id: str, who: Principal = Depends(require_role("expert")), ctx: AppContext = Depends(get_context)
+    session_id: str,
+    who: Annotated[Principal, Depends(require_role("expert"))],
+    client: Annotated[str | None, Depends(client_name)],
+    ctx: Annotated[AppContext, Depends(get_context)],
 ) -> Response:
     ctx.jobs.cancel_session(session_id)
     await ctx.hub.close_session(session_id)
     ctx.announced_captures.pop(session_id, None)
-    ctx.storage.delete_session(session_id, who.role)
+    ctx.storage.delete_session(session_id, who.actor(client))
     return Response(status_code=204)
+
+
+_OPERATOR_ERRORS = {
+    401: {"model": ErrorResponse, "description": "no bearer token"},
+    403: {"model": ErrorResponse, "description": "not the operator token, or a server without one"},
+}
+
+
+@router.get(
+    "/api/deleted-sessions",
+    response_model=DeletedSessionList,
+    summary="The tombstones of deleted sessions (operator)",
+    description="Needs the operator token; a server without one answers 403 (read the records with `pipg audit`).",
+    responses=_OPERATOR_ERRORS,
+)
+async def deleted_sessions(
+    operator: Annotated[Actor, Depends(require_operator)], ctx: Annotated[AppContext, Depends(get_context)]
+) -> DeletedSessionList:
+    return DeletedSessionList(sessions=[DeletedSessionInfo.of(d) for d in ctx.storage.list_deleted_sessions()])
+
+
+@router.get(
+    "/api/deleted-sessions/{session_id}",
+    response_model=SessionRecordExport,
+    summary="A deleted session's record: its tombstone and full audit log, as JSON or CSV (operator)",
+    description=(
+        "`format=json` (default): `{format, version, session, entries}`; `format=csv`: one row per audit entry "
+        "(columns " + ", ".join(retention.CSV_COLUMNS) + "; `details` as JSON)."
+    ),
+    responses={
+        200: {"content": {"application/json": {}, "text/csv": {"schema": {"type": "string"}}}, "description": "the record"},
+        **_OPERATOR_ERRORS,
+        404: {"model": ErrorResponse, "description": "no deleted session with this id"},
+    },
+)
+async def deleted_session_record(
+    session_id: str,
+    operator: Annotated[Actor, Depends(require_operator)],
+    ctx: Annotated[AppContext, Depends(get_context)],
+    format: Annotated[Literal["json", "csv"], Query(description="json (default) or csv")] = "json",
+) -> SessionRecordExport | Response:
+    record = retention.session_record(ctx.storage, session_id)
+    if record is None:
+        live = ctx.storage.get_session(session_id) is not None
+        raise HTTPException(404, f"session {session_id} is not deleted (its audit is at /api/sessions/{{id}}/audit)"
+                                 if live else f"no deleted session {session_id}")  # fmt: skip
+    if format == "csv":
+        return Response(retention.record_csv(record), media_type="text/csv; charset=utf-8",
+                        headers={"Content-Disposition": f'attachment; filename="pipg-session-{session_id}.csv"'})  # fmt: skip
+    return record

@@ -7,9 +7,10 @@ from importlib.metadata import PackageNotFoundError, version
 
 from fastapi import APIRouter
 
+from backend.routes import ApiRoute
 from backend.schemas import Health
 
-router = APIRouter(tags=["system"])
+router = APIRouter(tags=["system"], route_class=ApiRoute)
 
 
 def _version() -> str:

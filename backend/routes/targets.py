@@ -9,7 +9,7 @@ from backend.approvals import ApprovalError, TargetState
 from backend.auth import Principal, client_name, require_role
 from backend.context import AppContext, get_context
 from backend.registrations import RESULT_FILES
-from backend.routes import AUTH_ERRORS
+from backend.routes import AUTH_ERRORS, DISK_FULL, ApiRoute
 from backend.schemas import (
     ApprovalInfo,
     ApproveRequest,
@@ -24,7 +24,7 @@ from backend.schemas import (
     TargetList,
 )
 
-router = APIRouter(tags=["targets"])
+router = APIRouter(tags=["targets"], route_class=ApiRoute)
 
 _NOT_FOUND = {404: {"model": ErrorResponse, "description": "no such registration or plane in this session"}}
 
@@ -113,6 +113,7 @@ def _state(ctx: AppContext, session_id: str, registration_id: str, plane: str) -
         **_NOT_FOUND,
         409: {"model": ErrorResponse, "description": "a low-confidence registration, and no override"},
         422: {"model": ErrorResponse, "description": "not a rigid pose, or too far; an override without a reason"},
+        **DISK_FULL,
     },
 )
 async def approve_target(
@@ -125,7 +126,7 @@ async def approve_target(
 ) -> ApproveResult:
     body = body or ApproveRequest()
     try:
-        d = ctx.approvals.approve(session_id, plane, who.role, body.T_world_probe, body.registration_id, client=client,
+        d = ctx.approvals.approve(session_id, plane, who.actor(client), body.T_world_probe, body.registration_id,
                                   override=body.override, override_reason=body.override_reason)  # fmt: skip
     except ApprovalError as e:
         raise _http(e) from None
@@ -147,7 +148,7 @@ async def approve_target(
         "is withdrawn and the headset is sent `target_withdrawn`. Idempotent (`changed: false` the second time). "
         "A rejected target can be approved later."
     ),
-    responses={**AUTH_ERRORS, **_NOT_FOUND},
+    responses={**AUTH_ERRORS, **_NOT_FOUND, **DISK_FULL},
 )
 async def reject_target(
     session_id: str,
@@ -159,7 +160,7 @@ async def reject_target(
 ) -> RejectResult:
     body = body or RejectRequest()
     try:
-        d = ctx.approvals.reject(session_id, plane, who.role, body.reason, body.registration_id, client=client)
+        d = ctx.approvals.reject(session_id, plane, who.actor(client), body.reason, body.registration_id)
     except ApprovalError as e:
         raise _http(e) from None
     out = d.outcome
@@ -177,8 +178,9 @@ async def reject_target(
     response_model=AuditLog,
     summary="The session's audit log (expert)",
     description=(
-        "Every decision and delivery in order: who (role) approved or rejected which plane of which registration, "
-        "when, with which pose and reason, and when the headset acknowledged it."
+        "Every decision and delivery in order: who (`actor`, the role; `actor_name`, the person; `client`, the "
+        "declared program) approved or rejected which plane of which registration, when, with which pose and "
+        "reason, and when the headset acknowledged it."
     ),
     responses=AUTH_ERRORS,
 )

@@ -6,12 +6,12 @@ from fastapi import APIRouter, Depends, HTTPException
 
 from backend.auth import Principal, require_role
 from backend.context import AppContext, get_context
-from backend.routes import AUTH_ERRORS
+from backend.routes import AUTH_ERRORS, ApiRoute
 from backend.schemas import ErrorResponse, SdpAnswer, SdpOffer
 from backend.webrtc.expert import VideoUnavailable
 from backend.webrtc.peer import OfferError
 
-router = APIRouter(tags=["webrtc"])
+router = APIRouter(tags=["webrtc"], route_class=ApiRoute)
 
 
 @router.post(
@@ -44,7 +44,8 @@ async def headset_offer(
     summary="Connect an expert viewer (offer in, answer out)",
     description=(
         "The offer has receive-only video transceivers; the answer sends the headset's first-person camera "
-        "on the first and the ultrasound on the second (`tracks` says which). 409 while no headset streams."
+        "on the first and the ultrasound on the second (`tracks` says which). 409 while no headset streams: "
+        "none is connected (one still connecting counts as not yet; wait for `headset.connected`), or it sends no video."
     ),
     responses={**AUTH_ERRORS, 400: {"model": ErrorResponse}, 409: {"model": ErrorResponse}},
 )

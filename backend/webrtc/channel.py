@@ -4,9 +4,11 @@
 it numbers outgoing messages (``seq`` 1, 2, ...), acknowledges incoming ones that
 need it, resolves the futures of messages sent with :meth:`~MessageChannel.request`
 when their ``ack`` arrives, and answers malformed input with an ``error`` message
-instead of dropping it silently (a client developer sees why).
+instead of dropping it silently (a client developer sees why). No input, however
+malformed, raises out of the message callback: an exception there would reach
+aiortc's SCTP receive loop and end the association, i.e. drop the whole link.
 :class:`HeadsetChannel` is the backend's side, which also keeps the headset's
-latest poses.
+latest poses; :class:`Heartbeat` pings the peer and notices when it has gone silent.
 
 All methods run on the event loop (aiortc delivers data-channel events there);
 code on other threads hops over with ``loop.call_soon_threadsafe``.
@@ -19,6 +21,8 @@ import logging
 import time
 from collections.abc import Callable
 
+from aiortc.exceptions import InvalidStateError
+
 from backend.webrtc.messages import (
     BACKEND_TO_HEADSET,
     HEADSET_TO_BACKEND,
@@ -28,6 +32,7 @@ from backend.webrtc.messages import (
     Error,
     Hello,
     Message,
+    Ping,
     ProbePose,
     ProtocolError,
     decode,
@@ -56,8 +61,8 @@ class MessageChannel:
         sends: Message types this side may send.
         receives: Message types this side accepts; others get an ``error`` reply.
         on_message: Called as ``on_message(seq, message)`` for every valid message other
-            than ``ack``; raising :class:`ProtocolError` refuses it (an ``error`` reply
-            instead of the ``ack``).
+            than ``ack`` and ``ping`` (answered here); raising :class:`ProtocolError` refuses
+            it (an ``error`` reply instead of the ``ack``).
         ack_timeout_s: Default timeout of :meth:`request`.
     """
 
@@ -75,6 +80,8 @@ class MessageChannel:
         self._closed = False
         self.received = 0
         self.errors = 0
+        #: ``time.monotonic()`` of the latest incoming message, valid or not (None before the first).
+        self.last_received_at: float | None = None
 
     def add_handler(self, handler: MessageHandler) -> None:
         """Also call ``handler(seq, message)`` for every valid incoming message (before its ack)."""
@@ -208,11 +215,21 @@ class MessageChannel:
     # ------------------------------------------------------------------ receiving
 
     def _on_text(self, text) -> None:
+        """aiortc's ``message`` callback: handle one message; never raises (see the module docstring)."""
+        self.last_received_at = time.monotonic()
+        try:
+            self._handle_text(text)
+        except Exception as e:  # noqa: BLE001 -- a defect of ours, not the peer's: still answered, one line
+            self.errors += 1
+            log.error("a data-channel message could not be processed (%s: %.200s)", type(e).__name__, e)
+            self._reply_error(f"the server could not process this message ({type(e).__name__})", None)
+
+    def _handle_text(self, text) -> None:
         try:
             seq, msg = decode(text, self.receives)
         except ProtocolError as e:
             self.errors += 1
-            log.info("refused a data-channel message: %s", e)
+            log.info("refused a data-channel message: %.300s", e)
             self._reply_error(str(e), e.seq)
             return
         self.received += 1
@@ -220,6 +237,10 @@ class MessageChannel:
             fut = self._pending.get(msg.seq)
             if fut is not None and not fut.done():
                 fut.set_result(time.time())
+            return
+        if isinstance(msg, Ping):  # the heartbeat belongs to the channel, not to the application: only acked
+            if self.is_open:
+                self.send(Ack(seq))
             return
         try:
             self._dispatch(seq, msg)
@@ -242,7 +263,10 @@ class MessageChannel:
 
     def _reply_error(self, text: str, ref: int | None) -> None:
         if "error" in self.sends and self.is_open:
-            self.send(Error(text, ref))
+            try:
+                self.send(Error(text, ref))
+            except (ChannelClosed, InvalidStateError, ValueError) as e:  # closing: the reply is lost, not the link
+                log.info("could not send an error reply (%s: %.200s)", type(e).__name__, e)
 
 
 class HeadsetChannel(MessageChannel):
@@ -268,6 +292,69 @@ class HeadsetChannel(MessageChannel):
         elif isinstance(msg, Hello):
             self.hello = msg
         super()._dispatch(seq, msg)
+
+
+class Heartbeat:
+    """Pings the peer every ``interval_s`` and calls ``on_lost(silence_s)`` once nothing has arrived for ``timeout_s``.
+
+    Why: WebRTC notices a vanished peer only through ICE consent freshness, about 30 s, during
+    which the link looks connected and messages sent into it are lost. Every ``ping`` is acked,
+    so a live peer is heard at least once per interval; any incoming message counts.
+
+    Time during which this side's own event loop was blocked (the task woke late) is not counted
+    as the peer's silence: the peer's messages wait in the socket meanwhile.
+
+    Args:
+        channel: The channel to watch (and ping); the heartbeat ends when it closes.
+        interval_s: Time between pings.
+        timeout_s: Silence after which the peer is declared lost (longer than ``interval_s``).
+        on_lost: Called once, on the event loop, with the silence in seconds.
+    """
+
+    def __init__(self, channel: MessageChannel, interval_s: float, timeout_s: float, on_lost: Callable[[float], None]):
+        if not 0 < interval_s < timeout_s:
+            raise ValueError(f"the heartbeat needs 0 < interval ({interval_s}) < timeout ({timeout_s})")
+        self.channel = channel
+        self.interval_s = interval_s
+        self.timeout_s = timeout_s
+        self.on_lost = on_lost
+        self._task: asyncio.Task | None = None
+
+    def start(self) -> None:
+        """Start watching now (once the channel is open). Idempotent."""
+        if self._task is None:
+            self._task = asyncio.get_running_loop().create_task(self._run(), name="pipg-heartbeat")
+
+    async def stop(self) -> None:
+        if self._task is not None and self._task is not asyncio.current_task():
+            self._task.cancel()
+            await asyncio.wait({self._task})
+
+    async def _run(self) -> None:
+        clock = time.monotonic
+        heard = self.channel.last_received_at or clock()  # the channel just opened: count that as heard
+        deadline = heard + self.timeout_s
+        next_ping = clock()
+        while self.channel.is_open:
+            now = clock()
+            latest = self.channel.last_received_at
+            if latest is not None and latest > heard:
+                heard = latest
+                deadline = max(deadline, heard + self.timeout_s)
+            if now >= deadline:
+                self.on_lost(now - heard)
+                return
+            if now >= next_ping:
+                try:
+                    self.channel.send(Ping())
+                except (ChannelClosed, InvalidStateError):  # closing: the link's own teardown follows
+                    return
+                next_ping = now + self.interval_s
+            wake = min(deadline, next_ping)
+            await asyncio.sleep(max(0.0, wake - now))
+            late = clock() - wake
+            if late > 0.05:  # our own loop was busy: the peer is not to blame for that time
+                deadline += late
 
 
 def client_channel(*, on_message: MessageHandler | None = None, ack_timeout_s: float = 5.0) -> MessageChannel:

@@ -10,11 +10,17 @@ Each received track is fanned out with aiortc's :class:`MediaRelay`: the backend
 own :class:`~backend.webrtc.video.TrackConsumer` (latest frame, fps) is one
 subscriber, each expert viewer another. Subscriptions are unbuffered (latest frame
 wins), so a slow viewer drops frames instead of growing a queue.
+
+Once the data channel is open a :class:`~backend.webrtc.channel.Heartbeat` pings the
+headset; a headset silent for ``heartbeat_timeout_s`` is declared lost (:attr:`HeadsetLink.lost_at`)
+and its link closed, so that the session shows it at once and approvals wait for the
+next connection instead of going into a dead link.
 """
 
 from __future__ import annotations
 
 import logging
+import time
 
 from aiortc.codecs import CODECS
 from aiortc.contrib.media import MediaRelay
@@ -22,7 +28,12 @@ from aiortc.mediastreams import MediaStreamTrack
 from aiortc.rtcpeerconnection import find_common_codecs
 from aiortc.sdp import SessionDescription
 
-from backend.webrtc.channel import CHANNEL_LABEL, HeadsetChannel, MessageHandler
+from backend.webrtc.channel import (
+    CHANNEL_LABEL,
+    HeadsetChannel,
+    Heartbeat,
+    MessageHandler,
+)
 from backend.webrtc.messages import TRACK_ROLES
 from backend.webrtc.peer import OfferError, Peer, WebRTCOptions
 from backend.webrtc.video import TrackConsumer, VideoStats
@@ -65,6 +76,7 @@ class HeadsetLink(Peer):
     Attributes:
         channel: The ``pipg`` data channel (open once the headset's channel arrives).
         relay: The fan-out of the received tracks to consumers and expert viewers.
+        lost_at: When (Unix s) the heartbeat declared the headset lost; None while it answers.
     """
 
     def __init__(self, session_id: str, options: WebRTCOptions, on_message: MessageHandler | None = None):
@@ -73,6 +85,9 @@ class HeadsetLink(Peer):
         self.relay = MediaRelay()
         self._sources: list[MediaStreamTrack] = []  # received video tracks, in m-line order
         self._consumers: list[TrackConsumer] = []
+        self.lost_at: float | None = None
+        self._heartbeat = Heartbeat(self.channel, options.heartbeat_interval_s, options.heartbeat_timeout_s, self._lost)
+        self.channel.on_open(self._heartbeat.start)
         self.pc.on("datachannel", self._datachannel)
 
     def _datachannel(self, dc) -> None:
@@ -126,7 +141,14 @@ class HeadsetLink(Peer):
 
     # ------------------------------------------------------------------ teardown
 
+    def _lost(self, silence_s: float) -> None:
+        self.lost_at = time.time()
+        log.warning("the headset of session %s is lost: nothing received on the data channel for %.1f s",
+                    self.session_id, silence_s)  # fmt: skip
+        self.close_soon(f"heartbeat lost: nothing received for {silence_s:.1f} s")
+
     async def release(self) -> None:
+        await self._heartbeat.stop()
         self.channel.close()
 
     async def after_close(self) -> None:

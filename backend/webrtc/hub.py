@@ -4,7 +4,8 @@ The hub owns every server-side peer connection, so that deleting a session or
 stopping the app closes all of them (:meth:`PeerHub.close_session`,
 :meth:`PeerHub.close_all`), and a peer that closes on its own (failure, remote
 close, connect timeout) leaves the registry through its ``on_closed`` callback.
-A new headset offer for a session replaces the previous link.
+A new headset offer for a session replaces the previous link. A link closed because its
+heartbeat stopped is remembered as *lost* (:meth:`PeerHub.lost_at`) until the next one.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ class PeerHub:
         self.options = options
         self._headsets: dict[str, HeadsetLink] = {}
         self._experts: dict[str, set[ExpertViewer]] = defaultdict(set)
+        self._lost: dict[str, float] = {}  # session -> when its last headset link was lost
         self._locks: dict[str, asyncio.Lock] = defaultdict(asyncio.Lock)
         self._closing = False
 
@@ -35,6 +37,11 @@ class PeerHub:
         """The session's live headset link, or None."""
         link = self._headsets.get(session_id)
         return None if link is None or link.closed else link
+
+    def lost_at(self, session_id: str) -> float | None:
+        """When (Unix s) the session's headset stopped answering its heartbeat; None if it has not (or reconnected)."""
+        link = self._headsets.get(session_id)
+        return link.lost_at if link is not None else self._lost.get(session_id)
 
     def experts(self, session_id: str) -> list[ExpertViewer]:
         return [v for v in self._experts.get(session_id, ()) if not v.closed]
@@ -65,6 +72,7 @@ class PeerHub:
                 await link.close("offer refused")
                 raise
             self._headsets[session_id] = link
+            self._lost.pop(session_id, None)
             return link
 
     async def connect_expert(self, session_id: str, sdp: str, type_: str) -> ExpertViewer:
@@ -72,7 +80,7 @@ class PeerHub:
 
         Raises:
             OfferError: the offer is unusable.
-            VideoUnavailable: no headset is streaming in this session.
+            VideoUnavailable: no headset is connected (still connecting counts as not yet) in this session.
         """
         if self._closing:
             raise RuntimeError("the service is shutting down")
@@ -80,6 +88,10 @@ class PeerHub:
         link = self.headset(session_id)
         if link is None:
             raise VideoUnavailable("no headset is connected to this session; connect the expert after the headset")
+        if link.state != "connected":
+            # A viewer answered now would relay nothing until then, and end if the headset never connects.
+            raise VideoUnavailable(f"the headset of this session is not connected yet (connection state {link.state!r}); "
+                                   "connect the expert once the session's headset.connected is true")  # fmt: skip
         viewer = ExpertViewer(session_id, self.options, link)
         viewer.on_closed(self._expert_closed)
         try:
@@ -93,6 +105,8 @@ class PeerHub:
     def _headset_closed(self, peer: Peer) -> None:
         if self._headsets.get(peer.session_id) is peer:
             del self._headsets[peer.session_id]
+            if isinstance(peer, HeadsetLink) and peer.lost_at is not None:
+                self._lost[peer.session_id] = peer.lost_at
         # Viewers relay this link's tracks, which have ended: close them as well.
         for viewer in list(self._experts.get(peer.session_id, ())):
             if isinstance(viewer, ExpertViewer) and viewer.link is peer:
@@ -113,6 +127,7 @@ class PeerHub:
             peers.append(link)
         await asyncio.gather(*(p.close("session closed") for p in peers), return_exceptions=True)
         self._locks.pop(session_id, None)
+        self._lost.pop(session_id, None)
 
     async def close_all(self) -> None:
         """Close every peer (app shutdown)."""

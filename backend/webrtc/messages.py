@@ -11,6 +11,10 @@ poses are a stream (the latest wins), so they are never acknowledged.
 
 Poses are (4,4) rigid transforms in the world frame W (right-handed, metres, +z up)
 as row-major nested lists; a client converts from its engine frame first.
+
+:func:`decode` turns *any* input into a message or a :class:`ProtocolError` (oversized,
+nested too deeply, numbers too large...), never another exception: one bad message must
+cost its sender an ``error`` reply, not the link.
 """
 
 from __future__ import annotations
@@ -27,6 +31,10 @@ from pipeline.geometry import ORTHONORMAL_TOL, rotation_error
 
 #: Video track roles, in the default m-line order of the headset's offer.
 TRACK_ROLES: tuple[str, ...] = ("fpv", "ultrasound")
+
+#: Largest message accepted, in UTF-8 bytes. The largest real message (a pose) is under 1 KiB;
+#: aiortc itself would reassemble 256 KiB, so a bound of our own keeps parsing cheap.
+MAX_MESSAGE_BYTES = 64 * 1024
 
 
 class ProtocolError(PipgError):
@@ -47,7 +55,7 @@ def rigid_transform(name: str, value: Any) -> np.ndarray:
     """
     try:
         T = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer beyond float64
         raise ProtocolError(f"{name} must be a 4x4 matrix of numbers (row-major nested lists)") from None
     if T.shape != (4, 4):
         raise ProtocolError(f"{name} must be a 4x4 matrix (row-major nested lists), got shape {T.shape}")
@@ -74,9 +82,15 @@ def _str(name: str, value: Any) -> str:
 
 
 def _num(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ProtocolError(f"{name} must be a finite number")
-    return float(value)
+    try:
+        number = float(value)  # a JSON integer may exceed float64 (OverflowError)
+    except OverflowError:
+        number = math.inf
+    if not math.isfinite(number):
+        raise ProtocolError(f"{name} must be a finite number")
+    return number
 
 
 def _int(name: str, value: Any) -> int:
@@ -179,6 +193,22 @@ class Ack(Message):
 
 
 @dataclass(frozen=True)
+class Ping(Message):
+    """Either way, *PIPG*: the heartbeat. The receiver acks it like any other message.
+
+    The backend pings its headset every second and declares the headset lost when nothing at
+    all (an ack, a pose, anything) has arrived for a few seconds: a link whose peer died looks
+    open to WebRTC itself for about 30 s (ICE consent). A headset may ping the backend as well.
+    """
+
+    TYPE: ClassVar[str] = "ping"
+
+    @classmethod
+    def from_wire(cls, d):
+        return cls()
+
+
+@dataclass(frozen=True)
 class JobProgress(Message):
     """backend → headset: a job of this session progressed; ``fraction`` in [0, 1]."""
 
@@ -264,14 +294,15 @@ class Error(Message):
         return cls(str(d.get("message")), ref if isinstance(ref, int) else None)
 
 
-MESSAGE_TYPES: dict[str, type[Message]] = {
-    m.TYPE: m
-    for m in (Hello, CameraPose, ProbePose, CaptureReady, Ack, JobProgress, RegistrationReady, TargetApproved, TargetWithdrawn, Error)
-}
-HEADSET_TO_BACKEND = frozenset({"hello", "camera_pose", "probe_pose", "capture_ready", "ack"})
-BACKEND_TO_HEADSET = frozenset({"job_progress", "registration_ready", "target_approved", "target_withdrawn", "ack", "error"})
+_ALL_TYPES: tuple[type[Message], ...] = (Hello, CameraPose, ProbePose, CaptureReady, Ack, Ping, JobProgress,
+                                         RegistrationReady, TargetApproved, TargetWithdrawn, Error)  # fmt: skip
+MESSAGE_TYPES: dict[str, type[Message]] = {m.TYPE: m for m in _ALL_TYPES}
+HEADSET_TO_BACKEND = frozenset({"hello", "camera_pose", "probe_pose", "capture_ready", "ack", "ping"})
+BACKEND_TO_HEADSET = frozenset({"job_progress", "registration_ready", "target_approved", "target_withdrawn", "ack",
+                                "ping", "error"})  # fmt: skip
 #: Types the receiver must acknowledge with ``ack {seq}``.
-NEEDS_ACK = frozenset({"hello", "capture_ready", "job_progress", "registration_ready", "target_approved", "target_withdrawn"})
+NEEDS_ACK = frozenset({"hello", "capture_ready", "ping", "job_progress", "registration_ready", "target_approved",
+                       "target_withdrawn"})  # fmt: skip
 
 
 def encode(seq: int, message: Message) -> str:
@@ -281,6 +312,20 @@ def encode(seq: int, message: Message) -> str:
     return json.dumps({"type": message.TYPE, "seq": wire_seq, **body}, allow_nan=False)
 
 
+def _brief(text: str, limit: int = 60) -> str:
+    """``repr(text)`` cut to ``limit`` characters: an error reply or log line never echoes a large input."""
+    out = repr(text)
+    return out if len(out) <= limit else out[: limit - 3] + "..."
+
+
+def _utf8_size(text: str | bytes) -> int:
+    if isinstance(text, bytes):
+        return len(text)
+    if len(text) > MAX_MESSAGE_BYTES or 4 * len(text) <= MAX_MESSAGE_BYTES:
+        return len(text)  # decided by the length alone (a character is 1 to 4 bytes)
+    return len(text.encode("utf-8", "surrogatepass"))
+
+
 def decode(text: str | bytes, allowed: frozenset[str] | None = None) -> tuple[int, Message]:
     """Parse one wire message into ``(seq, message)``.
 
@@ -288,8 +333,12 @@ def decode(text: str | bytes, allowed: frozenset[str] | None = None) -> tuple[in
         allowed: Types this receiver accepts (e.g. :data:`HEADSET_TO_BACKEND`).
 
     Raises:
-        ProtocolError: with a message for the client's developer.
+        ProtocolError: for any input that is not an acceptable message (and nothing else),
+            with a message for the client's developer.
     """
+    size = _utf8_size(text)
+    if size > MAX_MESSAGE_BYTES:
+        raise ProtocolError(f"a message may be at most {MAX_MESSAGE_BYTES} bytes; this one has {size}")
     if isinstance(text, bytes):
         try:
             text = text.decode("utf-8")
@@ -299,6 +348,10 @@ def decode(text: str | bytes, allowed: frozenset[str] | None = None) -> tuple[in
         d = json.loads(text)
     except json.JSONDecodeError as e:
         raise ProtocolError(f"not valid JSON ({e})") from None
+    except RecursionError:
+        raise ProtocolError("not acceptable JSON: nested too deeply") from None
+    except ValueError:  # Python refuses integers of more than 4300 digits
+        raise ProtocolError("not acceptable JSON: a number has too many digits") from None
     if not isinstance(d, dict):
         raise ProtocolError("a message must be a JSON object with 'type' and 'seq'")
     seq = d.get("seq")
@@ -306,11 +359,15 @@ def decode(text: str | bytes, allowed: frozenset[str] | None = None) -> tuple[in
     kind = d.get("type")
     if seq is None:
         raise ProtocolError("'seq' must be a positive integer")
+    if not isinstance(kind, str):  # not even repr() it: a nested value could recurse deeply
+        raise ProtocolError(f"'type' must be a string naming the message type, got a JSON {type(kind).__name__}", seq)
     if kind not in MESSAGE_TYPES:
-        raise ProtocolError(f"unknown message type {kind!r}", seq)
+        raise ProtocolError(f"unknown message type {_brief(kind)}", seq)
     if allowed is not None and kind not in allowed:
         raise ProtocolError(f"{kind!r} is not accepted in this direction", seq)
     try:
         return seq, MESSAGE_TYPES[kind].from_wire(d)
     except ProtocolError as e:
         raise ProtocolError(str(e), seq) from None
+    except (ValueError, TypeError, ArithmeticError, RecursionError) as e:  # a field no check above foresaw
+        raise ProtocolError(f"{kind}: a field has an unusable value ({type(e).__name__})", seq) from None

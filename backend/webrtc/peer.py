@@ -44,6 +44,8 @@ class WebRTCOptions:
     ice_servers: tuple[str, ...] = ()
     connect_timeout_s: float = 30.0
     ack_timeout_s: float = 5.0
+    heartbeat_interval_s: float = 1.0
+    heartbeat_timeout_s: float = 3.5
 
 
 def rtc_configuration(ice_servers: tuple[str, ...] = ()) -> RTCConfiguration:

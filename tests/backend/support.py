@@ -260,3 +260,68 @@ def poll_until(predicate, timeout: float = 20.0, what: str = "condition"):
             return value
         time.sleep(0.1)
     raise AssertionError(f"timed out waiting for {what}")
+
+
+def registered_session(url: str, tmp_path: Path, rng: np.random.Generator, headers: dict[str, str] | None = None) -> dict:
+    """A new session with a capture and a finished registration (the server's registration function must be
+    a :class:`StoredResult` of a passing result, e.g. ``write_result(dir)``); returns the creation answer."""
+    import httpx
+
+    s = httpx.post(f"{url}/api/sessions", headers=headers).json()
+    zip_bytes = capture_zip(tmp_path, rng, name=f"capture-{s['id'][:8]}.zip")
+    r = httpx.post(f"{url}/api/sessions/{s['id']}/captures", content=zip_bytes,
+                   headers={**bearer(s["headset_token"]), "content-type": "application/zip"})  # fmt: skip
+    assert r.status_code == 201, r.text
+    r = httpx.post(f"{url}/api/sessions/{s['id']}/registrations", headers=bearer(s["expert_token"]))
+    assert r.status_code == 202, r.text
+    job_url = f"{url}/api/jobs/{r.json()['job_id']}"
+
+    def finished() -> dict | None:
+        job = httpx.get(job_url, headers=bearer(s["expert_token"])).json()
+        return None if job["state"] in ("queued", "running") else job
+
+    job = poll_until(finished, 20, "the registration")
+    assert job["state"] == "done", job
+    return s
+
+
+class FreezableHeadset:
+    """A headset client (``HeadsetClient``) on its own event loop thread, which can be frozen: a headset that dies.
+
+    Freezing stops its loop, so nothing more is sent (no ack, no SCTP or DTLS goodbye) and nothing
+    received is answered, exactly as when the device hangs or leaves the network. ``close()``
+    resumes the loop only to free the client's resources.
+    """
+
+    def __init__(self, url: str, session: dict):
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, name="freezable-headset", daemon=True)
+        self._thread.start()
+        self.client = self._run(self._make(url, session))
+
+    @staticmethod
+    async def _make(url: str, session: dict):
+        from backend.webrtc.client import HeadsetClient
+
+        return HeadsetClient(url, session["id"], session["headset_token"], headset_tracks(), loopback=True)
+
+    def _run(self, coro, timeout: float = 20.0):
+        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
+
+    def connect(self) -> None:
+        """Blocking (call it through ``asyncio.to_thread`` from a coroutine)."""
+        self._run(self.client.connect())
+
+    def freeze(self) -> None:
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join(5)
+        assert not self._thread.is_alive(), "the headset's loop did not stop"
+
+    def close(self) -> None:
+        """Blocking: close the client (thawing a frozen loop for that) and its loop."""
+        if self._thread.is_alive():
+            self._run(self.client.close())
+            self.freeze()
+        else:
+            self.loop.run_until_complete(self.client.close())
+        self.loop.close()

@@ -1,4 +1,5 @@
 import httpx
+import pytest
 
 from backend.app import create_app
 from backend.settings import MIB, Settings
@@ -7,6 +8,8 @@ from tests.backend.support import LiveServer
 
 FILES_PATH = "/api/sessions/{session_id}/registrations/{registration_id}/files/{name}"
 CAPTURE_PATH = "/api/sessions/{session_id}/captures/{capture_id}"
+#: viser's client files, served without a token (the scene comes only over the ticketed websocket).
+SCENE_CLIENT_PATH = "/api/sessions/{session_id}/scene/client/{asset}"
 
 
 def test_openapi_is_complete(server):
@@ -22,6 +25,9 @@ def test_openapi_is_complete(server):
         ("post", "/api/sessions/{session_id}/targets/{plane}/reject"), ("get", "/api/sessions/{session_id}/audit"),
         ("get", "/api/sessions/{session_id}/registrations/{registration_id}/files/{name}"),
         ("get", "/api/sessions/{session_id}/captures/{capture_id}"),
+        ("post", "/api/sessions/{session_id}/tokens"), ("get", "/api/deleted-sessions"),
+        ("get", "/api/deleted-sessions/{session_id}"),
+        ("post", "/api/sessions/{session_id}/scene/tickets"), ("get", SCENE_CLIENT_PATH),
     }  # fmt: skip
     assert {(m, p) for p, ops in paths.items() for m in ops} == expected
     tags = {t["name"] for t in spec["tags"]}
@@ -29,10 +35,10 @@ def test_openapi_is_complete(server):
         for method, op in ops.items():
             assert op.get("summary") and set(op["tags"]) <= tags, (method, path)
             ok = next(c for c in ("200", "201", "202", "204") if c in op["responses"])
-            if ok != "204" and path not in ("/api/jobs/{job_id}/events", FILES_PATH, CAPTURE_PATH):
+            if ok != "204" and path not in ("/api/jobs/{job_id}/events", FILES_PATH, CAPTURE_PATH, SCENE_CLIENT_PATH):
                 schema = op["responses"][ok]["content"]["application/json"]["schema"]
                 assert "$ref" in schema, f"{method} {path} has no response model"
-            if path != "/api/health":
+            if path not in ("/api/health", SCENE_CLIENT_PATH):
                 assert {"401", "403"} <= set(op["responses"]), f"{method} {path} documents no auth errors"
     upload = paths["/api/sessions/{session_id}/captures"]["post"]
     assert {"application/zip", "multipart/form-data"} <= set(upload["requestBody"]["content"])
@@ -68,3 +74,11 @@ def test_settings_from_env(monkeypatch, tmp_path):
     assert s.ice_servers == ("stun:a:3478", "stun:b:3478") and s.max_concurrent_jobs == 2
     assert Settings.from_env(tmp_path / "x", webrtc_loopback=False).webrtc_loopback is False
     assert "s3cret-op" not in repr(Settings(tmp_path, operator_token="s3cret-op")), "the operator token is not logged"
+
+
+def test_a_heartbeat_that_cannot_tell_a_live_headset_is_refused(tmp_path):
+    """Lost after less silence than between two pings would declare every headset lost."""
+    for interval, timeout in ((1.0, 1.0), (2.0, 1.0), (0.0, 3.5)):
+        with pytest.raises(ValueError, match="heartbeat"):
+            Settings(tmp_path, heartbeat_interval_s=interval, heartbeat_timeout_s=timeout)
+    assert Settings(tmp_path).heartbeat_interval_s + Settings(tmp_path).heartbeat_timeout_s < 5, "loss seen within 5 s"

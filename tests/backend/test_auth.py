@@ -7,7 +7,13 @@ import pytest
 
 from backend.auth import new_token, token_digest
 from backend.commands import headset_sim
-from tests.backend.support import LiveServer, bearer
+from tests.backend.support import (
+    LiveServer,
+    StoredResult,
+    bearer,
+    registered_session,
+    write_result,
+)
 
 
 def test_tokens_are_random_and_hashed_with_sha256():
@@ -137,3 +143,90 @@ def test_operator_token_gates_session_creation(operator_server):
     info = httpx.get(f"{url}/{s['id']}", headers=bearer(s["expert_token"])).json()
     assert info["label"] == "bay 2"
     assert httpx.get(f"{url}/{s['id']}", headers=bearer("op-secret")).status_code == 401, "the operator token is no session token"
+
+
+# --------------------------------------------------------------------------- named tokens (issue 13, item 11)
+
+
+@pytest.fixture
+def stored_server(settings, tmp_path):
+    """A server whose registrations copy a passing result directory (targets plax, psax, a4c)."""
+    srv = LiveServer(settings, register=StoredResult(write_result(tmp_path / "result"))).start()
+    yield srv
+    srv.stop()
+
+
+def _issue(url: str, sid: str, credential: str, name: str, role: str = "expert") -> httpx.Response:
+    return httpx.post(f"{url}/api/sessions/{sid}/tokens", json={"name": name, "role": role}, headers=bearer(credential))
+
+
+def _decide(url: str, sid: str, token: str, plane: str, verb: str, client: str) -> httpx.Response:
+    return httpx.post(f"{url}/api/sessions/{sid}/targets/{plane}/{verb}",
+                      headers={**bearer(token), "X-PIPG-Client": client})  # fmt: skip
+
+
+def test_a_named_tokens_decisions_are_audited_with_its_name(stored_server, tmp_path, rng):
+    url = stored_server.url
+    s = registered_session(url, tmp_path, rng)
+    r = _issue(url, s["id"], s["expert_token"], "Dr. Ada Lovelace")
+    assert r.status_code == 201, r.text
+    ada = r.json()
+    assert (ada["name"], ada["role"], ada["session_id"]) == ("Dr. Ada Lovelace", "expert", s["id"])
+    assert ada["token"].startswith("pipg_") and ada["token"] not in (s["expert_token"], s["headset_token"])
+    # The client header is what a script may set at will (once "operator"): it stays a client, never a person.
+    assert _decide(url, s["id"], ada["token"], "plax", "approve", "operator").status_code == 200
+    assert _decide(url, s["id"], ada["token"], "psax", "reject", "expert-page").status_code == 200
+    assert _decide(url, s["id"], s["expert_token"], "a4c", "approve", "viser-console").status_code == 200
+    audit = httpx.get(f"{url}/api/sessions/{s['id']}/audit", headers=bearer(ada["token"])).json()["entries"]
+    who = {(e["action"], e["plane"]): (e["actor"], e["actor_name"], e["client"]) for e in audit}
+    assert who["approve", "plax"] == ("expert", "Dr. Ada Lovelace", "operator")
+    assert who["reject", "psax"] == ("expert", "Dr. Ada Lovelace", "expert-page")
+    assert who["approve", "a4c"] == ("expert", "expert", "viser-console"), "the session's own token goes by its role"
+    issued = next(e for e in audit if e["action"] == "token_issued")
+    assert (issued["actor"], issued["actor_name"]) == ("expert", "expert")
+    assert issued["details"] == {"token_id": ada["id"], "name": "Dr. Ada Lovelace", "role": "expert"}
+    assert ada["token"] not in str(audit), "the token itself is never on record"
+    raw = b"".join(p.read_bytes() for p in (tmp_path / "data").glob("pipg.sqlite3*"))
+    assert ada["token"].encode() not in raw and token_digest(ada["token"]).encode() in raw
+
+
+def test_a_token_cannot_name_itself_otherwise(server):
+    url = server.url
+    s, other = _two_sessions(url)
+    ada = _issue(url, s["id"], s["expert_token"], "Dr. Ada").json()["token"]
+    for name in ("Dr. Bob", "Dr. Ada"):  # neither another person's token nor a second one of its own
+        r = _issue(url, s["id"], ada, name)
+        assert r.status_code == 403 and "a named token cannot issue tokens" in r.json()["detail"], r.text
+    for credential, status in [(s["headset_token"], 403), (other["expert_token"], 403), (new_token(), 401)]:
+        assert _issue(url, s["id"], credential, "Dr. Eve").status_code == status
+    r = httpx.post(f"{url}/api/sessions/{s['id']}/tokens", content=b'{"name": "Dr. Eve", ', headers={"content-type": "application/json"})
+    assert r.status_code == 401, "the credential is checked before the body is read"
+    for name in ("operator", "Expert", " system ", "", "   ", "Dr.\nEve", "x" * 101):
+        r = _issue(url, s["id"], s["expert_token"], name)
+        assert r.status_code == 422, (name, r.text)
+    assert _issue(url, s["id"], s["expert_token"], "Dr. Eve", role="operator").status_code == 422
+    r = httpx.post(f"{url}/api/sessions/{s['id']}/tokens", json={"name": "Dr. Eve", "actor_name": "Dr. Ada"},
+                   headers=bearer(s["expert_token"]))  # fmt: skip
+    assert r.status_code == 422, "no field but name and role"
+    nurse = _issue(url, s["id"], s["expert_token"], "nurse Kim", role="headset").json()["token"]
+    assert httpx.get(f"{url}/api/sessions/{s['id']}", headers=bearer(nurse)).json()["role"] == "headset"
+    assert _decide(url, s["id"], nurse, "plax", "approve", "x").status_code == 403, "a headset token, named or not"
+    assert httpx.get(f"{url}/api/sessions/{other['id']}", headers=bearer(ada)).status_code == 403
+    issued = [e for e in httpx.get(f"{url}/api/sessions/{s['id']}/audit", headers=bearer(s["expert_token"])).json()["entries"]
+              if e["action"] == "token_issued"]  # fmt: skip
+    assert [e["details"]["name"] for e in issued] == ["Dr. Ada", "nurse Kim"], "refused issues leave nothing"
+    assert httpx.delete(f"{url}/api/sessions/{s['id']}", headers=bearer(ada)).status_code == 204
+    assert httpx.get(f"{url}/api/sessions/{s['id']}", headers=bearer(nurse)).status_code == 401, "gone with the session"
+
+
+def test_with_an_operator_token_only_the_operator_issues_named_tokens(operator_server):
+    url = operator_server.url
+    s = httpx.post(f"{url}/api/sessions", headers=bearer("op-secret")).json()
+    r = _issue(url, s["id"], s["expert_token"], "Dr. Ada")
+    assert r.status_code == 403 and "only with the operator token" in r.json()["detail"]
+    assert _issue(url, "no-such-session", "op-secret", "Dr. Ada").status_code == 404
+    r = _issue(url, s["id"], "op-secret", "Dr. Ada")
+    assert r.status_code == 201, r.text
+    audit = httpx.get(f"{url}/api/sessions/{s['id']}/audit", headers=bearer(r.json()["token"])).json()["entries"]
+    assert [(e["action"], e["actor"], e["actor_name"]) for e in audit] == [
+        ("session_created", "operator", "operator"), ("token_issued", "operator", "operator")]  # fmt: skip

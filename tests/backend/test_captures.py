@@ -25,7 +25,9 @@ def _upload(server, session, body: bytes, content_type="application/zip", **kw):
 
 
 def _stored_files(server):
-    return sorted(p.relative_to(server.settings.data_dir).as_posix() for p in server.settings.data_dir.rglob("*") if p.is_file() and "sqlite" not in p.name)
+    """Files under the data directory but the database and the disk reserve (set aside at start)."""
+    return sorted(p.relative_to(server.settings.data_dir).as_posix() for p in server.settings.data_dir.rglob("*")
+                  if p.is_file() and "sqlite" not in p.name and p.name != "reserve")  # fmt: skip
 
 
 def _assert_nothing_stored(server, session):

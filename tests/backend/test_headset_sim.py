@@ -119,12 +119,17 @@ def test_first_person_path_follows_the_capture_poses(case):
 
 @pytest.mark.slow
 async def test_run_headset_in_process_streams_uploads_and_stops_cleanly_when_cancelled(settings, case):
-    """Without a registration: video, camera poses and the upload; then cancellation (what Ctrl-C does)."""
-    srv = LiveServer(settings).start()
+    """Without a registration: video, camera poses and the upload; then cancellation (what Ctrl-C does).
+
+    The server's heartbeat is fast (lost after 1 s of silence) and the simulator sends one camera pose
+    only: the acks of the pings alone keep the link.
+    """
+    srv = LiveServer(settings.with_(heartbeat_interval_s=0.2, heartbeat_timeout_s=1.0)).start()
     try:
         s = httpx.post(f"{srv.url}/api/sessions").json()
         lines: list[str] = []
-        config = HeadsetSimConfig(srv.url, s["id"], s["headset_token"], loopback=True, request_registration=False)
+        config = HeadsetSimConfig(srv.url, s["id"], s["headset_token"], loopback=True, request_registration=False,
+                                  pose_interval_s=60.0)  # fmt: skip
         baseline = len(asyncio.all_tasks())
         task = asyncio.create_task(run_headset(config, case=case, out=lines.append))
 
@@ -146,6 +151,7 @@ async def test_run_headset_in_process_streams_uploads_and_stops_cleanly_when_can
         assert i["captures"][0]["simulation"] is True and i["captures"][0]["n_views"] == len(case.capture.views)
         assert i["jobs"] == [], "--no-register: the headset does not start the registration"
         assert "waiting for the expert to start the registration" in lines
+        link = srv.ctx.hub.headset(s["id"])
         expert = ExpertClient(srv.url, s["id"], s["expert_token"], loopback=True)
         await expert.connect()
         try:
@@ -153,6 +159,8 @@ async def test_run_headset_in_process_streams_uploads_and_stops_cleanly_when_can
             assert expert.consumers["ultrasound"].latest_image().shape == (240, 320, 3)
         finally:
             await expert.close()
+        await asyncio.sleep(1.5)  # longer than the heartbeat's timeout, with nothing else to hear from the headset
+        assert srv.ctx.hub.headset(s["id"]) is link and link.lost_at is None, "the heartbeat was answered"
 
         task.cancel()
         with pytest.raises(asyncio.CancelledError):

@@ -6,6 +6,7 @@ import pytest
 from backend.webrtc.messages import (
     BACKEND_TO_HEADSET,
     HEADSET_TO_BACKEND,
+    MAX_MESSAGE_BYTES,
     MESSAGE_TYPES,
     NEEDS_ACK,
     Ack,
@@ -14,6 +15,7 @@ from backend.webrtc.messages import (
     Error,
     Hello,
     JobProgress,
+    Ping,
     ProbePose,
     ProtocolError,
     RegistrationReady,
@@ -37,6 +39,7 @@ EXAMPLES = [
     TargetApproved("psax", T, "a2", "r1", override=True),
     TargetWithdrawn("plax", "a1"),
     Error("bad", 4),
+    Ping(),
 ]
 
 
@@ -73,6 +76,12 @@ def test_directions_cover_all_types_and_acks_exclude_streams():
     assert NEEDS_ACK.isdisjoint({"ack", "camera_pose", "probe_pose", "error"})
 
 
+def test_the_heartbeat_goes_both_ways_and_is_acknowledged():
+    """A ping is answered with an ack, so a headset that acks every message already answers it."""
+    assert "ping" in HEADSET_TO_BACKEND and "ping" in BACKEND_TO_HEADSET and "ping" in NEEDS_ACK
+    assert json.loads(encode(4, Ping())) == {"type": "ping", "seq": 4}
+
+
 @pytest.mark.parametrize(
     "text, reason, seq",
     [
@@ -89,6 +98,19 @@ def test_directions_cover_all_types_and_acks_exclude_streams():
         ('{"type": "hello", "seq": 1, "tracks": ["fpv", "fpv"]}', "distinct roles", 1),
         ('{"type": "hello", "seq": 1, "tracks": ["thermal"]}', "distinct roles", 1),
         ('{"type": "ack", "seq": 0}', "'seq' must be a positive integer", None),
+        # issue 13: inputs that used to raise something else than ProtocolError (and drop the link)
+        ("[" * 100_000, f"at most {MAX_MESSAGE_BYTES} bytes; this one has 100000", None),
+        ("[" * 50_000, "nested too deeply", None),
+        ('{"type": "ack", "seq": ' + "9" * 5000 + "}", "too many digits", None),
+        ('{"type": "camera_pose", "seq": 5, "t": 1' + "0" * 400 + ', "T_world_camera": []}', "t must be a finite", 5),
+        ('{"type": "probe_pose", "seq": 6, "t": 0, "T_world_probe": [[1' + "0" * 400 + ", 0, 0, 0]]}",
+         "4x4 matrix of numbers", 6),
+        ('{"type": "job_progress", "seq": 7, "job_id": "j", "stage": "s", "fraction": 1' + "0" * 400 + "}",
+         "fraction must be a finite", 7),
+        ('{"type": ["ack"], "seq": 8}', "'type' must be a string naming the message type, got a JSON list", 8),
+        ('{"type": ' + "[" * 900 + "]" * 900 + ', "seq": 9}', "got a JSON list", 9),
+        ('{"type": "' + "x" * 1000 + '", "seq": 10}', r"unknown message type 'x{56}\.\.\.$", 10),
+        (b"\xff\xfe", "UTF-8", None),
     ],
 )
 def test_malformed_messages_are_explained(text, reason, seq):

@@ -187,3 +187,21 @@ def test_the_audit_log_names_the_client_of_each_decision(settings, tmp_path, rng
         assert next(e for e in audit if e["action"] == "registration_stored")["details"]["requested_by"] == "expert"
     finally:
         srv.stop()
+
+
+def test_option_combinations_the_pipeline_refuses_get_422_when_requested(settings, tmp_path, rng):
+    srv = _serve(settings, centroid_register)
+    try:
+        s, cid = _session_with_capture(srv.url, tmp_path, rng)  # a capture without priors
+        url = f"{srv.url}/api/sessions/{s['id']}/registrations"
+        r = httpx.post(url, json={"mode": "rgb_only", "priors": "pointcloud"}, headers=bearer(s["expert_token"]))
+        assert r.status_code == 422 and "cannot use priors 'pointcloud'" in r.json()["detail"][0]["msg"], r.text
+        for options, reason in (({"mode": "rgb_only"}, "has none; use mode full or icp_only"),
+                                ({"priors": "capture"}, "need a capture with priors")):  # fmt: skip
+            r = httpx.post(url, json=options, headers=bearer(s["expert_token"]))
+            assert r.status_code == 422 and reason in r.json()["detail"], (options, r.text)
+        assert srv.ctx.storage.list_jobs(s["id"]) == [], "nothing was queued to fail later"
+        r = httpx.post(url, json={"mode": "icp_only", "priors": "pointcloud"}, headers=bearer(s["expert_token"]))
+        assert r.status_code == 202 and _finished(srv.url, r.json()["job_id"], s["expert_token"])["state"] == "done"
+    finally:
+        srv.stop()

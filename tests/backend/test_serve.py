@@ -2,6 +2,7 @@
 
 import argparse
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -12,7 +13,9 @@ from pathlib import Path
 import httpx
 import pytest
 
+from backend import exposure
 from backend.commands import serve
+from pipeline.errors import PipgError
 
 REPO = Path(__file__).resolve().parents[2]
 # The command module is driven the way backend/cli.py drives every command.
@@ -38,12 +41,17 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _start(data_dir, port):
+def _env() -> dict[str, str]:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     env.pop("PIPG_OPERATOR_TOKEN", None)
+    return env
+
+
+def _start(data_dir, port, *options: str):
     proc = subprocess.Popen(
-        [sys.executable, "-c", LAUNCH, "serve", "--port", str(port), "--data-dir", str(data_dir), "--webrtc-loopback"],
-        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        [sys.executable, "-c", LAUNCH, "serve", "--port", str(port), "--data-dir", str(data_dir), "--webrtc-loopback",
+         *options],
+        cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     deadline = time.monotonic() + 30
     while True:
@@ -81,3 +89,44 @@ def test_serve_runs_and_a_restart_keeps_the_session(tmp_path):
         assert r.status_code == 200 and r.json()["id"] == s["id"]
     finally:
         _stop(proc)
+
+
+# --------------------------------------------------------------------------- exposure (issue 13, item 12)
+
+
+@pytest.mark.parametrize("host, token, insecure, refused", [
+    ("127.0.0.1", None, False, False), ("::1", None, False, False), ("localhost", None, False, False),
+    ("0.0.0.0", "op", False, False), ("0.0.0.0", None, True, False),
+    ("0.0.0.0", None, False, True), ("::", None, False, True), ("192.168.1.20", None, False, True),
+    ("bedside.local", None, False, True),
+])  # fmt: skip
+def test_open_session_creation_is_allowed_only_on_loopback(host, token, insecure, refused):
+    if refused:
+        with pytest.raises(PipgError, match=f"refusing to serve {re.escape(host)} without an operator token"):
+            exposure.check_exposure(host, token, insecure)
+    else:
+        exposure.check_exposure(host, token, insecure)
+
+
+@pytest.mark.slow  # a subprocess: pipg's own start-up takes seconds
+def test_serve_on_a_non_loopback_address_without_a_token_refuses_to_start(tmp_path):
+    # The real command line. A server that started would serve until the timeout; this one must exit by itself
+    # (its time is mostly ``pipg``'s start-up: the check runs before the service is even imported).
+    r = subprocess.run([sys.executable, "-m", "backend.cli", "serve", "--host", "0.0.0.0", "--port", str(_free_port()),
+                        "--data-dir", str(tmp_path / "data")],
+                       check=False, cwd=REPO, env=_env(), capture_output=True, text=True, timeout=90)  # fmt: skip
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    assert "error: refusing to serve 0.0.0.0 without an operator token" in r.stderr and "--insecure-open-sessions" in r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "data").exists(), "it stopped before touching anything"
+
+
+@pytest.mark.slow  # a subprocess: pipg's own start-up takes seconds
+def test_serve_with_insecure_open_sessions_starts_and_warns(tmp_path):
+    port = _free_port()
+    proc = _start(tmp_path / "data", port, "--host", "0.0.0.0", "--insecure-open-sessions")
+    try:
+        assert httpx.post(f"http://127.0.0.1:{port}/api/sessions").status_code == 201, "open, as asked"
+    finally:
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=20)
+    assert "--insecure-open-sessions: anyone who can reach 0.0.0.0 can create sessions" in err

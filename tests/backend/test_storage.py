@@ -1,3 +1,4 @@
+import json
 import sqlite3
 import threading
 
@@ -5,7 +6,13 @@ import numpy as np
 import pytest
 
 from backend.auth import new_token, token_digest
-from backend.storage import INTERRUPTED_MESSAGE, Storage, StorageError
+from backend.storage import (
+    INTERRUPTED_MESSAGE,
+    SCHEMA_VERSION,
+    Actor,
+    Storage,
+    StorageError,
+)
 from pipeline.geometry import make_transform
 
 POSE = make_transform(np.eye(3), [0.1, 0.2, 0.9])
@@ -200,7 +207,10 @@ def test_deleting_a_session_keeps_its_audit(tmp_path):
     assert s.list_approvals(sid) == []
     assert not s.session_dir(sid).exists()
     assert [a.action for a in s.list_audit(sid)][-1] == "session_deleted"
+    tomb = s.get_deleted_session(sid)
+    assert (tomb.label, tomb.deleted_by) == ("bed 3", Actor("expert", "expert")) and tomb.deleted_at >= tomb.created_at
     assert s.delete_session(sid, "expert") is False
+    assert [d.id for d in s.list_deleted_sessions()] == [sid]
 
 
 def test_everything_survives_reopening(tmp_path):
@@ -279,6 +289,12 @@ def test_withdrawal_acks_and_pending_withdrawals(tmp_path):
     assert [e.action for e in s.list_audit(sid)][-3:] == ["approve", "withdrawal_acked", "reject"]
 
 
+def _drop_schema_4_columns(db: sqlite3.Connection) -> None:
+    """What schema 4 added to existing tables (its new tables may stay: schema 3 code ignores them)."""
+    db.execute("ALTER TABLE audit DROP COLUMN actor_name")
+    db.execute("ALTER TABLE audit DROP COLUMN client")
+
+
 def test_schema_1_is_migrated(tmp_path):
     s = Storage(tmp_path)
     sid = _session(s).id
@@ -287,10 +303,11 @@ def test_schema_1_is_migrated(tmp_path):
     with s._tx() as db:  # make it a schema-1 database, as round one wrote it
         db.execute("ALTER TABLE approvals DROP COLUMN withdrawal_acked_at")
         db.execute("ALTER TABLE approvals DROP COLUMN override_reason")
+        _drop_schema_4_columns(db)
         db.execute("UPDATE meta SET value='1' WHERE key='schema_version'")
     s.close()
     s2 = Storage.open(tmp_path)
-    assert s2._query("SELECT value FROM meta WHERE key='schema_version'")[0][0] == "3"
+    assert s2._query("SELECT value FROM meta WHERE key='schema_version'")[0][0] == str(SCHEMA_VERSION)
     assert s2.get_approval(a.id).active and s2.get_approval(a.id).withdrawal_acked_at is None
     assert s2.mark_withdrawal_acked(a.id) is True
 
@@ -302,12 +319,171 @@ def test_schema_2_is_migrated_and_its_approvals_are_no_overrides(tmp_path):
     a = s.approve_target(reg.id, "plax", "expert").approval
     with s._tx() as db:  # a schema-2 database, as written before quality overrides existed
         db.execute("ALTER TABLE approvals DROP COLUMN override_reason")
+        _drop_schema_4_columns(db)
         db.execute("UPDATE meta SET value='2' WHERE key='schema_version'")
     s.close()
     s2 = Storage.open(tmp_path)
-    assert s2._query("SELECT value FROM meta WHERE key='schema_version'")[0][0] == "3"
+    assert s2._query("SELECT value FROM meta WHERE key='schema_version'")[0][0] == str(SCHEMA_VERSION)
     assert s2.get_approval(a.id).active and not s2.get_approval(a.id).override
     out = s2.approve_target(reg.id, "a4c", "expert", override_reason="checked by palpation", quality_reasons=["r1"])
     assert out.approval.override and out.approval.override_reason == "checked by palpation"
     entry = s2.list_audit(sid)[-1]
     assert entry.details["override"] is True and entry.details["quality_reasons"] == ["r1"]
+
+
+# --------------------------------------------------------------------------- schema 3 → 4 (issue 13, item 11)
+
+#: The schema-3 DDL exactly as backend/storage.py created it before schema 4 (a frozen copy: the test
+#: builds the database an existing deployment has, not one derived from today's code).
+SCHEMA_3_DDL = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS sessions (
+    id TEXT PRIMARY KEY,
+    created_at REAL NOT NULL,
+    label TEXT,
+    headset_token_sha256 TEXT NOT NULL UNIQUE,
+    expert_token_sha256 TEXT NOT NULL UNIQUE
+);
+CREATE TABLE IF NOT EXISTS captures (
+    id TEXT PRIMARY KEY,
+    session_id TEXT NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+    created_at REAL NOT NULL,
+    path TEXT NOT NULL,
+    size_bytes INTEGER NOT NULL,
+    sha256 TEXT NOT NULL,
+    n_views INTEGER NOT NULL,
+    n_points INTEGER NOT NULL,
+    n_priors INTEGER NOT NULL,
+    posture_hint TEXT,
+    simulation INTEGER NOT NULL
+);
+CREATE INDEX IF NOT EXISTS captures_session ON captures(session_id, created_at);
+CREATE TABLE IF NOT EXISTS jobs (
+    id TEXT PRIMARY KEY,
+    session_id TEXT NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+    kind TEXT NOT NULL,
+    state TEXT NOT NULL CHECK (state IN ('queued', 'running', 'done', 'failed', 'cancelled')),
+    stage TEXT,
+    fraction REAL NOT NULL DEFAULT 0,
+    error TEXT,
+    params TEXT NOT NULL DEFAULT '{}',
+    result TEXT,
+    created_at REAL NOT NULL,
+    started_at REAL,
+    finished_at REAL,
+    updated_at REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS jobs_session ON jobs(session_id, created_at);
+CREATE TABLE IF NOT EXISTS registrations (
+    id TEXT PRIMARY KEY,
+    session_id TEXT NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+    capture_id TEXT NOT NULL REFERENCES captures(id) ON DELETE CASCADE,
+    job_id TEXT REFERENCES jobs(id) ON DELETE SET NULL,
+    created_at REAL NOT NULL,
+    path TEXT NOT NULL,
+    summary TEXT NOT NULL DEFAULT '{}'
+);
+CREATE INDEX IF NOT EXISTS registrations_session ON registrations(session_id, created_at);
+CREATE TABLE IF NOT EXISTS targets (
+    registration_id TEXT NOT NULL REFERENCES registrations(id) ON DELETE CASCADE,
+    plane TEXT NOT NULL,
+    T_world_probe TEXT NOT NULL,
+    state TEXT NOT NULL CHECK (state IN ('proposed', 'approved', 'rejected')),
+    details TEXT NOT NULL DEFAULT '{}',
+    updated_at REAL NOT NULL,
+    PRIMARY KEY (registration_id, plane)
+);
+CREATE TABLE IF NOT EXISTS approvals (
+    id TEXT PRIMARY KEY,
+    session_id TEXT NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+    registration_id TEXT NOT NULL REFERENCES registrations(id) ON DELETE CASCADE,
+    plane TEXT NOT NULL,
+    T_world_probe TEXT NOT NULL,
+    adjusted INTEGER NOT NULL,
+    decided_by TEXT NOT NULL CHECK (decided_by IN ('headset', 'expert', 'operator')),
+    decided_at REAL NOT NULL,
+    acked_at REAL,
+    withdrawn_at REAL,
+    superseded_by TEXT,
+    withdrawal_acked_at REAL,
+    override_reason TEXT
+);
+CREATE INDEX IF NOT EXISTS approvals_target ON approvals(registration_id, plane, decided_at);
+-- The audit log outlives its session on purpose (no foreign key): who decided what stays on record.
+CREATE TABLE IF NOT EXISTS audit (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    time REAL NOT NULL,
+    session_id TEXT NOT NULL,
+    actor TEXT NOT NULL,
+    action TEXT NOT NULL,
+    plane TEXT,
+    registration_id TEXT,
+    details TEXT NOT NULL DEFAULT '{}'
+);
+CREATE INDEX IF NOT EXISTS audit_session ON audit(session_id, id);
+"""
+
+
+def _schema_3_database(data_dir, headset: str, expert: str) -> dict:
+    """A schema-3 data directory as a deployment has it: a session with a capture, a registration, an
+    approval acknowledged by the headset, and their audit entries (some naming their client)."""
+    (data_dir / "sessions" / "s1" / "captures").mkdir(parents=True)
+    (data_dir / "sessions" / "s1" / "captures" / "c1.zip").write_bytes(b"zip")
+    (data_dir / "sessions" / "s1" / "registrations" / "r1").mkdir(parents=True)
+    (data_dir / "sessions" / "s1" / "registrations" / "r1" / "result.json").write_text("{}")
+    pose = json.dumps(POSE.tolist())
+    db = sqlite3.connect(data_dir / "pipg.sqlite3")
+    db.executescript(SCHEMA_3_DDL)
+    with db:
+        db.execute("INSERT INTO meta VALUES ('schema_version', '3')")
+        db.execute("INSERT INTO sessions VALUES ('s1', 100.0, 'bed 3', ?, ?)", (token_digest(headset), token_digest(expert)))
+        db.execute("INSERT INTO captures VALUES ('c1', 's1', 101.0, 'sessions/s1/captures/c1.zip', 3, ?, 2, 10, 0, "
+                   "'supine', 1)", ("0" * 64,))  # fmt: skip
+        db.execute("INSERT INTO registrations VALUES ('r1', 's1', 'c1', NULL, 102.0, 'sessions/s1/registrations/r1', '{}')")
+        db.execute("INSERT INTO targets VALUES ('r1', 'plax', ?, 'approved', '{}', 103.0)", (pose,))
+        db.execute("INSERT INTO approvals VALUES ('a1', 's1', 'r1', 'plax', ?, 0, 'expert', 103.0, 104.0, NULL, NULL, "
+                   "NULL, NULL)", (pose,))  # fmt: skip
+        entries = [
+            (100.0, "operator", "session_created", None, None, {}),
+            (101.0, "headset", "capture_uploaded", None, None, {"capture_id": "c1"}),
+            (102.0, "system", "registration_stored", None, "r1",
+             {"capture_id": "c1", "job_id": None, "targets": 1, "requested_by": "expert", "client": "viser-console"}),
+            (103.0, "expert", "approve", "plax", "r1", {"approval_id": "a1", "adjusted": False, "client": "expert-page"}),
+            (104.0, "headset", "approval_acked", "plax", "r1", {"approval_id": "a1"}),
+        ]  # fmt: skip
+        db.executemany("INSERT INTO audit (time, session_id, actor, action, plane, registration_id, details) "
+                       "VALUES (?, 's1', ?, ?, ?, ?, ?)",
+                       [(t, actor, action, plane, rid, json.dumps(d)) for t, actor, action, plane, rid, d in entries])  # fmt: skip
+    db.close()
+    return {"entries": entries}
+
+
+def test_a_schema_3_database_is_migrated_keeping_its_sessions_and_audit(tmp_path):
+    headset, expert = new_token(), new_token()
+    old = _schema_3_database(tmp_path, headset, expert)
+    s = Storage.open(tmp_path)
+    assert s._query("SELECT value FROM meta WHERE key='schema_version'")[0][0] == "4" == str(SCHEMA_VERSION)
+    assert s.get_session("s1").label == "bed 3" and s.get_session("s1").created_at == 100.0
+    assert s.find_token(token_digest(headset)) == ("s1", "headset") and s.find_token(token_digest(expert)) == ("s1", "expert")
+    assert [c.id for c in s.list_captures("s1")] == ["c1"] and s.abspath(s.get_capture("c1").path).read_bytes() == b"zip"
+    assert s.get_registration("r1") is not None and (s.abspath("sessions/s1/registrations/r1") / "result.json").exists()
+    a = s.get_approval("a1")
+    assert a.active and a.acked_at == 104.0 and a.decided_by == "expert" and not a.override
+    audit = s.list_audit("s1")
+    assert [(e.time, e.actor, e.action, e.plane, e.registration_id, dict(e.details)) for e in audit] == old["entries"]
+    assert [e.actor_name for e in audit] == [e.actor for e in audit], "old entries: the session's own tokens, named by role"
+    assert [e.client for e in audit] == [None, None, "viser-console", "expert-page", None]
+
+    # The migrated store does what a new one does, and a reopening migrates nothing twice.
+    s.issue_token("s1", token_digest("ada"), "expert", "Dr. Ada", "expert")
+    s.approve_target("r1", "plax", Actor("expert", "Dr. Ada", "expert-page"), make_transform(np.eye(3), [0.1, 0.21, 0.9]))
+    s.close()
+    s = Storage.open(tmp_path)
+    assert s.find_token(token_digest("ada")) == ("s1", "expert")
+    assert s.delete_session("s1", Actor("expert", "Dr. Ada")) is True
+    tomb = s.get_deleted_session("s1")
+    assert (tomb.label, tomb.created_at, tomb.deleted_by.name) == ("bed 3", 100.0, "Dr. Ada")
+    audit = s.list_audit("s1")
+    assert [(e.time, e.actor, e.action) for e in audit[:5]] == [(t, actor, action) for t, actor, action, *_ in old["entries"]]
+    assert [(e.action, e.actor_name) for e in audit[5:]] == [("token_issued", "expert"), ("approve", "Dr. Ada"),
+                                                             ("session_deleted", "Dr. Ada")]  # fmt: skip

@@ -2,6 +2,8 @@
 
 import asyncio
 import json
+import logging
+import time
 
 import httpx
 import numpy as np
@@ -9,6 +11,7 @@ import pytest
 
 from backend.webrtc.client import ExpertClient, HeadsetClient, SignallingError
 from backend.webrtc.messages import (
+    MAX_MESSAGE_BYTES,
     Ack,
     CameraPose,
     CaptureReady,
@@ -21,11 +24,15 @@ from tests.backend.support import (
     FPV,
     ULTRASOUND,
     FlatVideoTrack,
+    FreezableHeadset,
     LiveServer,
+    StoredResult,
     bearer,
     capture_zip,
     headset_tracks,
+    registered_session,
     wait_until,
+    write_result,
 )
 
 
@@ -404,5 +411,133 @@ async def test_track_roles_from_msid(server, session):
         assert headset.answer["tracks"] == ["ultrasound", "fpv"]
         info = await _video_frames(server, session, 3)
         assert info["video"]["fpv"]["width"] == FPV["width"] and info["video"]["ultrasound"]["width"] == ULTRASOUND["width"]
+    finally:
+        await headset.close()
+
+
+# --------------------------------------------------------------------------- issue 13: bounded input, honest state
+
+
+async def test_malformed_messages_leave_the_link_up(server, session, caplog):
+    """Each bad message gets its own ``error`` and one log line; the link and the channel keep working."""
+    headset = _headset(server, session)
+    await headset.connect()
+    link = server.ctx.hub.headset(session["id"])
+    bad = [
+        "[" * 100_000,  # over the size limit
+        "[" * 50_000,  # under it, but nested beyond the parser's recursion limit
+        '{"type": "camera_pose", "seq": 7, "t": 1' + "0" * 400 + ', "T_world_camera": []}',  # an int beyond float64
+        '{"type": ["ack"], "seq": 8}',  # an unhashable type
+        b"\xff\xfe",  # binary, not UTF-8
+    ]
+    try:
+        with caplog.at_level(logging.INFO, logger="backend.webrtc.channel"):
+            for text in bad:
+                headset.channel._dc.send(text)
+            errors = [(await headset.next_message("error", timeout=5))[1] for _ in bad]
+        assert [e.ref for e in errors] == [None, None, 7, 8, None]
+        for err, why in zip(errors, [f"at most {MAX_MESSAGE_BYTES} bytes", "nested too deeply", "t must be a finite number",
+                                     "'type' must be a string", "UTF-8"]):  # fmt: skip
+            assert why in err.message, (why, err.message)
+        refused = [r for r in caplog.records if r.name == "backend.webrtc.channel" and "refused" in r.getMessage()]
+        assert len(refused) == len(bad) and all(r.exc_info is None and len(r.getMessage()) < 400 for r in refused)
+
+        # the same link still works both ways
+        headset.channel.send(CameraPose(3.0, look_at(np.array([1.0, 0.5, 1.6]), np.zeros(3))))
+        await wait_until_info(server, session, lambda i: (i["headset"]["camera_pose"] or {}).get("t") == 3.0)
+        await server.acall(lambda: link.channel.request(JobProgress("j1", "fit", 0.5)))
+        assert server.ctx.hub.headset(session["id"]) is link and link.state == "connected"
+    finally:
+        await headset.close()
+
+
+async def test_an_expert_offer_while_the_headset_is_still_connecting_gets_409(server, session):
+    """docs/protocol.md: 409 while no headset streams; a headset that has not connected yet streams nothing."""
+    from aiortc import RTCPeerConnection
+
+    from backend.webrtc.loopback import loopback_candidates
+
+    pc = RTCPeerConnection()  # a headset that offers and never applies the answer: its link stays "connecting"
+    for t in headset_tracks():
+        pc.addTransceiver(t, direction="sendonly")
+    pc.createDataChannel("pipg")
+    expert = ExpertClient(server.url, session["id"], session["expert_token"], loopback=True)
+    try:
+        with loopback_candidates():
+            await pc.setLocalDescription(await pc.createOffer())
+        async with httpx.AsyncClient() as c:
+            r = await c.post(f"{server.url}/api/sessions/{session['id']}/webrtc/headset",
+                             json={"sdp": pc.localDescription.sdp, "type": "offer"}, headers=bearer(session["headset_token"]))  # fmt: skip
+        assert r.status_code == 200, r.text
+        link = server.ctx.hub.headset(session["id"])
+        await wait_until(lambda: link.state == "connecting", 5, what="the link to be connecting")
+        with pytest.raises(SignallingError) as e:
+            await expert.connect()
+        assert e.value.status == 409 and "not connected yet (connection state 'connecting')" in e.value.detail
+        assert server.ctx.hub.experts(session["id"]) == [], "the refused viewer left nothing behind"
+    finally:
+        await expert.close()
+        await pc.close()
+
+
+@pytest.fixture
+def quick_heartbeat(settings, tmp_path):
+    """A server whose heartbeat is five times faster than the default (0.2 s pings, lost after 1 s of silence),
+    and whose registrations copy a stored result (targets to approve without running the pipeline)."""
+    srv = LiveServer(settings.with_(heartbeat_interval_s=0.2, heartbeat_timeout_s=1.0),
+                     register=StoredResult(write_result(tmp_path / "result"))).start()  # fmt: skip
+    yield srv
+    srv.stop()
+
+
+async def test_a_dead_headset_is_seen_lost_at_once_and_approvals_wait_for_it(quick_heartbeat, tmp_path, rng):
+    srv = quick_heartbeat
+    s = await asyncio.to_thread(registered_session, srv.url, tmp_path, rng)
+    dead = FreezableHeadset(srv.url, s)
+    again = _headset(srv, s)
+    try:
+        await asyncio.to_thread(dead.connect)
+        await wait_until_info(srv, s, lambda i: i["headset"]["connected"])
+        link = srv.ctx.hub.headset(s["id"])
+        await asyncio.sleep(0.6)  # several heartbeats answered: a live headset is not lost
+        assert link.lost_at is None and not link.closed
+
+        dead.freeze()
+        t0 = time.monotonic()
+        info = await wait_until_info(srv, s, lambda i: i["headset"]["connection_state"] == "lost", timeout=5)
+        lost_after = time.monotonic() - t0
+        assert 0.8 < lost_after < 3.0, f"lost after {lost_after:.2f} s (timeout 1 s)"
+        assert not info["headset"]["connected"] and info["headset"]["lost_at"] == pytest.approx(time.time(), abs=5)
+        assert link.closed and "heartbeat lost" in link.close_reason
+
+        # an approval made now is queued, not sent into the dead link ...
+        async with httpx.AsyncClient() as c:
+            r = await c.post(f"{srv.url}/api/sessions/{s['id']}/targets/plax/approve", headers=bearer(s["expert_token"]))
+        assert r.status_code == 200 and r.json()["sent"] == 0, r.text
+        approval_id = r.json()["approval"]["approval_id"]
+
+        # ... and delivered once the headset is back
+        await again.connect()
+        _, msg = await again.next_message("target_approved")
+        assert msg.approval_id == approval_id
+        info = await wait_until_info(srv, s, lambda i: i["headset"]["connected"])
+        assert info["headset"]["connection_state"] == "connected" and info["headset"]["lost_at"] is None
+    finally:
+        await again.close()
+        await asyncio.to_thread(dead.close)
+
+
+async def test_a_busy_server_loop_does_not_count_as_a_silent_headset(quick_heartbeat):
+    """The backend's own stall (here 2 s, twice the timeout) is not the headset's silence."""
+    srv = quick_heartbeat
+    async with httpx.AsyncClient() as c:
+        s = (await c.post(f"{srv.url}/api/sessions")).json()
+    headset = _headset(srv, s)
+    await headset.connect()
+    try:
+        link = srv.ctx.hub.headset(s["id"])
+        await asyncio.to_thread(srv.call, time.sleep, 2.0)  # blocks the server's event loop
+        await asyncio.sleep(0.5)
+        assert link.lost_at is None and not link.closed and srv.ctx.hub.headset(s["id"]) is link
     finally:
         await headset.close()

@@ -8,8 +8,9 @@ loopback). Steps:
    output until it prints the expert page's URL;
 2. open the URL in Chromium (software WebGL): the page loads, both videos play (their
    decoded-frame counters advance), and the embedded viser client's scene state
-   (``window.__viserSceneTree`` in the viser iframe) holds the body, the skeleton and
-   one probe per target the service lists;
+   (``window.__viserSceneTree`` in the viser iframe, served by the service's scene proxy
+   and connected with a single-use scene ticket) holds the body, the skeleton and one
+   probe per target the service lists;
 3. click *Approve* for ``plax`` on the page: the service marks it approved and the
    headset acknowledges it, the viser scene turns its probe green, and the demo's
    simulated headset prints ``APPROVED plax``;
@@ -163,11 +164,14 @@ def run(screenshot: Path) -> dict:
                 "Object.fromEntries(['fpv','ultrasound'].map(r => { const v = document.getElementById('video-' + r);"
                 " return [r, [v.videoWidth, v.videoHeight]]; }))"
             )
-            # 3. The viser scene (in its iframe, its own port) holds body, skeleton and targets.
-            port = parse_qs(urlsplit(url).query)["viser"][0]
-            viser = next((f for f in page.frames if f is not page.main_frame and urlsplit(f.url).port == int(port)), None)
+            # 3. The viser scene (in its iframe, through the service's proxy) holds body, skeleton and targets.
+            session = parse_qs(urlsplit(url).query)["session"][0]
+            viser = next((f for f in page.frames if urlsplit(f.url).path == f"/api/sessions/{session}/scene/client/"), None)
             if viser is None:
-                raise Failure(f"no viser iframe among {[f.url for f in page.frames]}")
+                raise Failure(f"no scene iframe served by the service among {[f.url for f in page.frames]}")
+            scene_ws = parse_qs(urlsplit(viser.url).query)["websocket"][0]
+            if urlsplit(scene_ws).netloc != urlsplit(url).netloc or "ticket=pipgscene_" not in scene_ws:
+                raise Failure(f"the scene's websocket is not the service's, with a ticket: {scene_ws}")
             need = json.dumps([*REQUIRED_NODES, *(f"/targets/{p}/transducer" for p in planes)])
             wait_for(viser, f"window.__viserSceneTree && {need}.every(n => window.__viserSceneTree.getState()[n])", 180,
                      "the scene's nodes")  # fmt: skip

@@ -11,6 +11,9 @@ Without Chromium, playwright or network namespaces the test is skipped, unless
 
 The low-confidence test needs no video, so no namespace: the page talks to a service on
 127.0.0.1 that stored a result whose quality check failed (the pipeline's result format).
+Nor does the wrong-credential test: a service and a real 3D console, opened with a wrong
+token or session (no scene, an error) and then with the right one (the scene, through the
+service's proxy).
 """
 
 from __future__ import annotations
@@ -115,8 +118,8 @@ def test_the_page_warns_of_a_low_confidence_registration_and_approves_only_with_
             page = browser.new_page(viewport={"width": 1600, "height": 900})
             errors: list[str] = []
             page.on("pageerror", lambda e: errors.append(str(e)))
-            # No 3D console here: the scene's iframe points at a closed port and stays empty.
-            page.goto(f"{srv.url}/?session={s['id']}&token={s['expert_token']}&viser=1")
+            # No 3D console here: the page says the scene is unavailable and works without it.
+            page.goto(f"{srv.url}/?session={s['id']}&token={s['expert_token']}")
             page.wait_for_selector("#quality-banner:not([hidden])", timeout=30_000)
             banner = page.inner_text("#quality-banner")
             assert LOW_CONFIDENCE_TITLE in banner and all(r in banner for r in LOW_CONFIDENCE_QUALITY["reasons"])
@@ -146,4 +149,109 @@ def test_the_page_warns_of_a_low_confidence_registration_and_approves_only_with_
         entry = next(e for e in audit if e["action"] == "approve")
         assert entry["details"]["client"] == "expert-page" and entry["details"]["override_reason"] == "landmarks checked by palpation"
     finally:
+        srv.stop()
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+@pytest.mark.skipif(PAGE_MISSING is not None and not REQUIRED, reason=f"{PAGE_MISSING} (PIPG_REQUIRE_BROWSER=1 fails instead)")
+def test_the_page_with_a_wrong_token_or_session_shows_an_error_and_no_scene(tmp_path):
+    if PAGE_MISSING is not None:
+        pytest.fail(f"PIPG_REQUIRE_BROWSER=1, but the browser test cannot run: {PAGE_MISSING}", pytrace=False)
+    from playwright.sync_api import sync_playwright
+
+    from backend.settings import Settings
+    from console.client import BackendClient
+    from console.server import ConsoleServer
+    from tests.backend.support import LiveServer
+    from tests.console.browser_flow import CHROMIUM_ARGS
+
+    srv = LiveServer(Settings(data_dir=tmp_path / "data")).start()
+    console = None
+    try:
+        s, other = (httpx.post(f"{srv.url}/api/sessions").json() for _ in range(2))
+        console = ConsoleServer(BackendClient(srv.url, s["id"], s["expert_token"]), port=0, poll_interval=0.5).start()
+        srv.app.state.scenes.register(s["id"], console.port)
+        viewers: list[object] = []
+        console.viser.on_client_connect(viewers.append)
+        # (session, token, what the page must say); each URL also names viser's port, as the page's URLs
+        # did before the scene moved behind the service: the page must not embed it.
+        wrong = [
+            (s["id"], "pipg_not-a-token", "unknown token"),
+            (s["id"], s["headset_token"], "not this session's expert token"),
+            (s["id"], other["expert_token"], "not this session's expert token"),
+            ("0" * 32, s["expert_token"], "no such session"),
+        ]
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+            for session_id, token, why in wrong:
+                page = browser.new_page()
+                scene_requests: list[str] = []
+                page.on("request", lambda r, seen=scene_requests: seen.append(r.url) if "/scene/" in r.url else None)
+                page.goto(f"{srv.url}/?session={session_id}&token={token}&viser={console.port}")
+                page.wait_for_selector("#setup-error:not([hidden])", timeout=15_000)
+                error = page.inner_text("#setup-error")
+                assert "refused" in error and why in error, error
+                time.sleep(1.5)  # nothing may follow the refusal
+                assert page.get_attribute("#scene", "src") is None, "a refused page embeds no scene"
+                assert [f.url for f in page.frames if f is not page.main_frame] in ([], ["about:blank"])
+                assert page.query_selector_all("button[data-action=approve], button[data-action=reject]") == []
+                assert scene_requests == [], scene_requests
+                page.close()
+            assert viewers == [], "no refused page reached the 3D console"
+            # The right token: the scene, through the service; only a ticket in its URL.
+            page = browser.new_page()
+            page.goto(f"{srv.url}/?session={s['id']}&token={s['expert_token']}")
+            page.wait_for_function("document.getElementById('scene').src !== ''", timeout=15_000)
+            src = page.get_attribute("#scene", "src")
+            assert src.startswith(f"/api/sessions/{s['id']}/scene/client/?websocket=") and "ticket%3Dpipgscene_" in src
+            assert s["expert_token"] not in src and page.is_hidden("#setup-error")
+            deadline = time.monotonic() + 30
+            while (frame := next((f for f in page.frames if "/scene/client/" in f.url), None)) is None:
+                assert time.monotonic() < deadline, f"the scene's iframe did not load: {[f.url for f in page.frames]}"
+                page.wait_for_timeout(100)  # lets playwright take in the frame's navigation
+            frame.wait_for_function("window.__viserSceneTree && Object.keys(window.__viserSceneTree.getState()).length > 2",
+                                    timeout=60_000)  # fmt: skip
+            assert len(viewers) == 1 and len(console.viser.get_clients()) == 1
+            browser.close()
+    finally:
+        if console is not None:
+            console.stop()
+        srv.stop()
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+@pytest.mark.skipif(PAGE_MISSING is not None and not REQUIRED, reason=f"{PAGE_MISSING} (PIPG_REQUIRE_BROWSER=1 fails instead)")
+def test_the_page_says_when_the_headset_is_lost(tmp_path):
+    """A headset that dies (its loop frozen: no goodbye) reads "connection lost" on the page within seconds."""
+    if PAGE_MISSING is not None:
+        pytest.fail(f"PIPG_REQUIRE_BROWSER=1, but the browser test cannot run: {PAGE_MISSING}", pytrace=False)
+    from playwright.sync_api import sync_playwright
+
+    from backend.settings import Settings
+    from tests.backend.support import FreezableHeadset, LiveServer
+    from tests.console.browser_flow import CHROMIUM_ARGS
+
+    srv = LiveServer(Settings(data_dir=tmp_path / "data", webrtc_loopback=True, heartbeat_interval_s=0.2,
+                              heartbeat_timeout_s=1.0)).start()  # fmt: skip
+    headset = None
+    try:
+        s = httpx.post(f"{srv.url}/api/sessions").json()
+        headset = FreezableHeadset(srv.url, s)
+        headset.connect()
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+            page = browser.new_page()
+            page.goto(f"{srv.url}/?session={s['id']}&token={s['expert_token']}")
+            status = "document.getElementById('headset-status')"
+            page.wait_for_function(f"{status}.textContent.startsWith('headset: connected')", timeout=15_000)
+            headset.freeze()
+            page.wait_for_function(f"{status}.textContent.includes('connection lost')", timeout=10_000)
+            assert "approvals are queued" in page.inner_text("#headset-status")
+            assert "pill-lost" in page.get_attribute("#headset-status", "class")
+            browser.close()
+    finally:
+        if headset is not None:
+            headset.close()
         srv.stop()

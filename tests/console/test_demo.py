@@ -44,12 +44,18 @@ def probe_color(demo, plane: str) -> tuple[int, ...]:
 def test_the_demo_serves_the_page_and_the_console(demo):
     assert any("service on" in ln for ln in demo.lines) and any("3D console" in ln for ln in demo.lines)
     q = httpx.URL(demo.url).params
-    assert q["session"] == demo.session_id and q["token"] == demo.expert_token and int(q["viser"]) == demo.console.port
+    assert dict(q) == {"session": demo.session_id, "token": demo.expert_token}, "the page finds the scene itself"
     page = httpx.get(demo.base_url + "/", timeout=10)
     assert page.status_code == 200 and "remote expert console" in page.text and "app.js" in page.text
     assert httpx.get(demo.base_url + "/app.js", timeout=10).status_code == 200
-    viser_page = httpx.get(demo.console.url(), timeout=10)
+    # The console listens on loopback, and the service serves it behind the expert's credential.
+    assert demo.console.host == "127.0.0.1"
+    scene = f"{demo.base_url}/api/sessions/{demo.session_id}/scene"
+    viser_page = httpx.get(f"{scene}/client/", timeout=10)
     assert viser_page.status_code == 200 and "<html" in viser_page.text.lower()
+    assert httpx.post(f"{scene}/tickets", timeout=10).status_code == 401
+    ticket = httpx.post(f"{scene}/tickets", headers={"Authorization": f"Bearer {demo.expert_token}"}, timeout=10)
+    assert ticket.status_code == 201 and ticket.json()["websocket"].startswith(f"/api/sessions/{demo.session_id}/scene/ws?ticket=")
 
 
 def test_the_console_shows_the_services_registration(demo):
@@ -78,6 +84,8 @@ def test_approving_in_the_viser_panel_reaches_the_headset_and_turns_the_probe_gr
     assert any(e.action == "approval_acked" and e.plane == "psax" for e in audit)
     approve = next(e for e in audit if e.action == "approve" and e.plane == "psax")
     assert approve.details["client"] == "viser-console", "the audit log names the console the decision came from"
+    assert (approve.actor, approve.actor_name, approve.client) == ("expert", "demo expert", "viser-console"), \
+        "and the person: the demo's console decides with a token issued to its expert"
 
 
 def test_an_adjusted_pose_stays_on_the_skin_and_is_what_the_headset_gets(demo):

@@ -114,3 +114,11 @@ def test_a_quality_verdict_the_console_cannot_read_is_low_confidence(raw, low, w
     q = RegistrationQuality.from_json(raw)
     assert q.low_confidence is low
     assert why is None or any(why in r for r in q.reasons)
+
+
+def test_a_headset_whose_heartbeat_stopped_reads_lost_not_merely_disconnected():
+    lost = SessionStatus.from_json({"id": "s1", "headset": {"connected": False, "connection_state": "lost", "lost_at": 1.0}})
+    never = SessionStatus.from_json({"id": "s1", "headset": {"connected": False, "connection_state": None}})
+    up = SessionStatus.from_json({"id": "s1", "headset": {"connected": True, "connection_state": "connected"}})
+    assert lost.headset_lost and not lost.headset_connected
+    assert not never.headset_lost and not up.headset_lost

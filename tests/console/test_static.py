@@ -57,7 +57,7 @@ def test_the_page_uses_only_documented_endpoints_and_sends_the_token_as_a_bearer
     api = re.search(r"async function api\(.*?\n\}", js, re.DOTALL).group(0)
     assert '"X-PIPG-Client": "expert-page"' in api, "every request names the page for the audit log"
     used = set(re.findall(r"`\$\{sessionPath\(\)\}(/[a-z/]*)", js))
-    assert used <= {"/targets", "/targets/", "/audit", "/registrations", "/webrtc/expert"}, used
+    assert used <= {"/targets", "/targets/", "/audit", "/registrations", "/webrtc/expert", "/scene/tickets"}, used
     assert 'addTransceiver("video", { direction: "recvonly" })' in js
     assert "history.replaceState" in js, "the token leaves the address bar"
 
