@@ -43,7 +43,7 @@ Patient registration and initial probe placement guidance for tele-ultrasound.
 
 A **session** joins one headset and remote experts. Create it with `POST /api/sessions`;
 the answer holds a **headset token** and an **expert token**, sent as
-`Authorization: Bearer <token>`. Every endpoint but `/api/health` needs one of them:
+`Authorization: Bearer <token>`. Every endpoint but `/api/health` and `/api/spec` needs one of them:
 401 for a missing or unknown token, 403 for another session's token or the wrong role.
 Errors answer `{"detail": "<reason>"}`.
 

@@ -59,6 +59,7 @@ from backend.webrtc.channel import ChannelClosed
 from backend.webrtc.hub import PeerHub
 from backend.webrtc.messages import Message, TargetApproved, TargetWithdrawn, rigid_transform
 from pipeline.errors import PipgError
+from pipeline.spec import MAX_ADJUSTMENT_M
 
 log = logging.getLogger(__name__)
 
@@ -114,7 +115,8 @@ class Approvals:
         ack_warn_s: After this long without an ack a warning is logged (the ack still counts later).
     """
 
-    def __init__(self, storage: Storage, hub: PeerHub, *, max_adjustment_m: float = 0.05, ack_warn_s: float = 5.0):
+    def __init__(self, storage: Storage, hub: PeerHub, *, max_adjustment_m: float = MAX_ADJUSTMENT_M,
+                 ack_warn_s: float = 5.0):
         self.storage = storage
         self.hub = hub
         self.max_adjustment_m = max_adjustment_m

@@ -36,19 +36,12 @@ from backend.quality import quality_of
 from backend.storage import Actor, CaptureRecord, JobRecord, Storage
 from pipeline.capture import CaptureLimits
 from pipeline.errors import PipgError
+from pipeline.spec import MODES, PRESETS, PRIORS
 
 REGISTRATION_JOB = "registration"
 
-#: The values :class:`RegistrationOptions` accepts. They mirror ``pipeline.registration.MODES``,
-#: the built-in prior providers and ``pipeline.guidance.AVAILABILITY_PRESETS`` (a test keeps
-#: them equal); they are spelt out here so that the HTTP schema needs no torch import.
-MODES = ("full", "icp_only", "rgb_only")
-PRIORS = ("auto", "capture", "pointcloud")
-PRESETS = ("paper", "reachable", "all")
-
-#: The files of a registration result (``pipeline.registration.result.FILES``), the only
-#: names the files endpoint serves.
-RESULT_FILES = ("result.json", "mesh.ply", "labels.npz", "skeleton.json", "targets.json")
+# The values RegistrationOptions accepts (MODES, PRIORS, PRESETS) come from the light spec, which the
+# pipeline uses too: the HTTP schema needs no torch import.
 
 #: result.json keys copied into a registration's summary (session listings).
 SUMMARY_KEYS = ("body_model", "posture", "simulation", "total_s", "timings_s", "residuals_m", "warnings", "planes")
@@ -153,7 +146,7 @@ def _forward_only(progress: ProgressFn) -> ProgressFn:
 def _check_priors(options: RegistrationOptions, capture: CaptureRecord) -> None:
     """Refuse, when asked, the options that the pipeline would refuse for this capture a moment later.
 
-    Its rules (``pipeline.registration.priors.get_provider``, ``register_body``): priors
+    Its rules (``pipeline.registration.providers.get_provider``, ``register_body``): priors
     ``capture`` need a capture with priors; ``rgb_only`` fits RGB priors alone, so with
     ``auto`` it too needs them (``auto`` falls back to the point cloud).
     """

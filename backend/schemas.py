@@ -20,6 +20,7 @@ from backend.storage import (
     RegistrationRecord,
 )
 from backend.webrtc.messages import ProtocolError, rigid_transform
+from pipeline.spec import JobStateName, Mode, Posture, Preset, PriorsName, ResultFile, TargetStateName
 
 Matrix4 = list[list[float]]
 
@@ -49,6 +50,29 @@ class Health(BaseModel):
     status: Literal["ok"] = "ok"
     version: str
     time: float = Field(description="server time, Unix seconds")
+
+
+class PlaneSpec(BaseModel):
+    plane: str = Field(description="scan-plane name (docs/conventions.md)")
+    title: str = Field(description="the view's name as the console and the page show it")
+
+
+class Spec(BaseModel):
+    """The closed sets and limits this service uses (``pipeline.spec``), for clients that show or check them."""
+
+    modes: list[Mode] = Field(description="registration modes (the `mode` of a registration request)")
+    priors: list[PriorsName] = Field(description="prior providers (the `priors` of a registration request)")
+    presets: list[Preset] = Field(description="guidance availability presets (the `preset` of a registration request)")
+    default_preset: Preset
+    postures: list[Posture] = Field(description="every posture, e.g. a capture's posture hint")
+    planes: list[PlaneSpec] = Field(description="every scan plane with its title, in the conventions' order")
+    job_states: list[JobStateName]
+    target_states: list[TargetStateName]
+    result_files: list[ResultFile] = Field(description="the files of a registration result")
+    max_adjustment_m: float = Field(
+        description="largest distance (m) between an approved adjusted probe position and the proposed one, as "
+        "this service enforces it (setting max_adjustment_m)"
+    )
 
 
 class SessionCreate(BaseModel):
@@ -127,7 +151,7 @@ class JobInfo(BaseModel):
     job_id: str
     session_id: str
     kind: str = Field(examples=["registration"])
-    state: Literal["queued", "running", "done", "failed", "cancelled"]
+    state: JobStateName
     stage: str | None = Field(None, description="current stage name, as reported by the job")
     fraction: float = Field(ge=0, le=1, description="progress in [0, 1]")
     error: str | None = Field(None, description="why it failed or was cancelled")
@@ -153,13 +177,13 @@ class RegistrationRequest(BaseModel):
         "properties": {"mode": {"const": "rgb_only"}, "priors": {"const": "pointcloud"}},
     }})  # fmt: skip
     capture_id: str | None = Field(None, description="capture to register; default: the session's latest capture")
-    mode: Literal["full", "icp_only", "rgb_only"] = Field(
+    mode: Mode = Field(
         "full", description="the paper's configurations: full pipeline, ICP without part matching, RGB priors only"
     )
-    priors: Literal["auto", "capture", "pointcloud"] = Field(
+    priors: PriorsName = Field(
         "auto", description="human-mesh priors: the capture's (auto when it has some) or placed from the point cloud"
     )
-    preset: Literal["paper", "reachable", "all"] = Field(
+    preset: Preset = Field(
         "paper", description="which scan planes each posture offers (paper: the paper's pilot)"
     )
 
@@ -309,7 +333,7 @@ class TargetInfo(BaseModel):
     """
 
     plane: str = Field(examples=["plax"])
-    state: Literal["proposed", "approved", "rejected"]
+    state: TargetStateName
     T_world_probe: Matrix4 | None = Field(None, description="the proposed probe pose, 4x4 P→W")
     position: list[float] | None = Field(None, description="proposed probe position in W, metres")
     wxyz: list[float] | None = Field(None, description="proposed probe orientation, quaternion wxyz")

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from pipeline.capture import CaptureLimits
+from pipeline.spec import MAX_ADJUSTMENT_M
 
 MIB = 1024**2
 
@@ -63,7 +64,8 @@ class Settings:
         max_adjustment_m: An expert may approve a target with an adjusted pose whose
             position is at most this far (metres) from the proposed one: the probe must
             stay on the patient's skin, and a larger correction means the registration
-            itself is off.
+            itself is off. Default ``pipeline.spec.MAX_ADJUSTMENT_M`` (5 cm); the console and the
+            page read the value in force from ``GET /api/spec``.
         torch_threads: torch's intra-op threads for the registration jobs (process-wide), or
             None for torch's default (one per core). 1 by default: the service shares a
             small machine with video streaming and up to two concurrent jobs, and torch's
@@ -90,7 +92,7 @@ class Settings:
     ack_timeout_s: float = 5.0
     heartbeat_interval_s: float = 1.0
     heartbeat_timeout_s: float = 3.5
-    max_adjustment_m: float = 0.05
+    max_adjustment_m: float = MAX_ADJUSTMENT_M
     torch_threads: int | None = 1
     operator_token: str | None = field(default=None, repr=False)
 

@@ -32,6 +32,7 @@ import logging
 import os
 import shutil
 import sqlite3
+import string
 import threading
 import time
 import uuid
@@ -42,6 +43,10 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.atomic import replace_atomically
+from pipeline.geometry import check_rigid
+from pipeline.spec import JOB_STATES, TARGET_STATES, TERMINAL_JOB_STATES
+
 log = logging.getLogger(__name__)
 
 #: 2: ``approvals.withdrawal_acked_at`` (the headset's ack of a ``target_withdrawn``).
@@ -50,13 +55,28 @@ log = logging.getLogger(__name__)
 #:    tombstones of deleted sessions (``deleted_sessions``).
 SCHEMA_VERSION = 4
 
-JOB_STATES = ("queued", "running", "done", "failed", "cancelled")
-TERMINAL_JOB_STATES = frozenset({"done", "failed", "cancelled"})
-TARGET_STATES = ("proposed", "approved", "rejected")
 ROLES = ("headset", "expert")
+#: Who may decide an approval: a session's roles, or the operator (``approvals.decided_by``).
+DECIDERS = ("headset", "expert", "operator")
 INTERRUPTED_MESSAGE = "interrupted by a server restart"
 
-_SCHEMA = """
+
+def sql_in(values: Sequence[str]) -> str:
+    """``values`` as the SQL list of a ``CHECK (column IN ...)``: ``('a', 'b')``.
+
+    Why the exact spacing: SQLite keeps a table's ``CREATE`` text, so a database created before the
+    constraints were built from the spec holds this same text, and ``_SCHEMA``'s ``IF NOT EXISTS``
+    finds nothing to change (no migration).
+    """
+    bad = [v for v in values if not v.replace("_", "").isalnum()]
+    if bad or not values:
+        raise ValueError(f"a CHECK list takes plain names only, got {list(values)}")
+    return "(" + ", ".join(f"'{v}'" for v in values) + ")"
+
+
+# The closed sets' CHECK constraints are built from the spec's tuples ($job_states, ...), so that the
+# database refuses exactly what the code refuses.
+_SCHEMA = string.Template("""
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS sessions (
     id TEXT PRIMARY KEY,
@@ -83,7 +103,7 @@ CREATE TABLE IF NOT EXISTS jobs (
     id TEXT PRIMARY KEY,
     session_id TEXT NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
     kind TEXT NOT NULL,
-    state TEXT NOT NULL CHECK (state IN ('queued', 'running', 'done', 'failed', 'cancelled')),
+    state TEXT NOT NULL CHECK (state IN $job_states),
     stage TEXT,
     fraction REAL NOT NULL DEFAULT 0,
     error TEXT,
@@ -109,7 +129,7 @@ CREATE TABLE IF NOT EXISTS targets (
     registration_id TEXT NOT NULL REFERENCES registrations(id) ON DELETE CASCADE,
     plane TEXT NOT NULL,
     T_world_probe TEXT NOT NULL,
-    state TEXT NOT NULL CHECK (state IN ('proposed', 'approved', 'rejected')),
+    state TEXT NOT NULL CHECK (state IN $target_states),
     details TEXT NOT NULL DEFAULT '{}',
     updated_at REAL NOT NULL,
     PRIMARY KEY (registration_id, plane)
@@ -121,7 +141,7 @@ CREATE TABLE IF NOT EXISTS approvals (
     plane TEXT NOT NULL,
     T_world_probe TEXT NOT NULL,
     adjusted INTEGER NOT NULL,
-    decided_by TEXT NOT NULL CHECK (decided_by IN ('headset', 'expert', 'operator')),
+    decided_by TEXT NOT NULL CHECK (decided_by IN $deciders),
     decided_at REAL NOT NULL,
     acked_at REAL,
     withdrawn_at REAL,
@@ -151,7 +171,7 @@ CREATE TABLE IF NOT EXISTS tokens (
     id TEXT PRIMARY KEY,
     session_id TEXT NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
     token_sha256 TEXT NOT NULL UNIQUE,
-    role TEXT NOT NULL CHECK (role IN ('headset', 'expert')),
+    role TEXT NOT NULL CHECK (role IN $roles),
     name TEXT NOT NULL,
     created_at REAL NOT NULL,
     issued_by TEXT NOT NULL
@@ -167,7 +187,9 @@ CREATE TABLE IF NOT EXISTS deleted_sessions (
     deleted_by_name TEXT NOT NULL,
     deleted_by_client TEXT
 );
-"""
+""").substitute(
+    job_states=sql_in(JOB_STATES), target_states=sql_in(TARGET_STATES), deciders=sql_in(DECIDERS), roles=sql_in(ROLES)
+)
 
 
 def _migrate_1_to_2(db: sqlite3.Connection) -> None:
@@ -230,11 +252,12 @@ def _dumps(value: Any) -> str:
 
 
 def _matrix(T: Any) -> list[list[float]]:
-    """(4,4) transform as nested lists of floats (the stored and wire form)."""
-    a = np.asarray(T, dtype=np.float64)
-    if a.shape != (4, 4):
-        raise ValueError(f"expected a 4x4 transform, got shape {a.shape}")
-    return a.tolist()
+    """(4,4) rigid transform as nested lists of floats (the stored and wire form).
+
+    Raises:
+        NotRigidError: (a ValueError) when ``T`` is not a rigid 4x4, before anything is written.
+    """
+    return check_rigid(T, "T_world_probe").tolist()
 
 
 # --------------------------------------------------------------------------- records
@@ -645,7 +668,7 @@ class Storage:
             with self._tx() as db:
                 yield db
                 dest.parent.mkdir(parents=True, exist_ok=True)
-                os.replace(staged, dest)
+                replace_atomically(staged, dest)
         except BaseException:
             if dest.exists() and not staged.exists():
                 os.replace(dest, staged)

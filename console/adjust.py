@@ -28,11 +28,12 @@ import numpy as np
 from pipeline.anatomy import body_surface
 from pipeline.body import PosedBody
 from pipeline.errors import PipgError
-from pipeline.geometry import invert_transform, make_transform, normalize
+from pipeline.geometry import NotRigidError, check_rigid, invert_transform, make_transform, normalize
 from pipeline.guidance.placement import FOOTPRINT_RADIUS
+from pipeline.spec import MAX_ADJUSTMENT_M
 
-#: The backend refuses an adjusted pose farther than this (m) from its proposal (docs/protocol.md).
-MAX_ADJUSTMENT_M = 0.05
+# MAX_ADJUSTMENT_M: the default of the backend's limit (m) on an adjusted pose's distance from its
+# proposal; the console uses the limit the service reports (GET /api/spec, docs/protocol.md).
 
 
 class AdjustmentError(PipgError):
@@ -59,35 +60,33 @@ def skin_frame(contact: np.ndarray, outward_normal: np.ndarray, marker_hint: np.
 
 
 def _rigid(T: np.ndarray, what: str) -> np.ndarray:
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise AdjustmentError(f"{what} must be a finite 4x4 matrix, got shape {T.shape}")
-    R = T[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-4 or abs(np.linalg.det(R) - 1.0) > 1e-4:
-        raise AdjustmentError(f"{what} is not a rigid transform")
-    return T
+    try:
+        return check_rigid(T, what)
+    except NotRigidError as e:
+        raise AdjustmentError(str(e)) from None
 
 
 @dataclass(frozen=True)
 class Displacement:
     """How far an adjusted pose is from its proposal: ``distance`` (m) of the probe origins,
-    ``angle`` (rad) of the relative rotation."""
+    ``angle`` (rad) of the relative rotation, and the backend's limit on the distance, ``limit_m``."""
 
     distance: float
     angle: float
+    limit_m: float = MAX_ADJUSTMENT_M
 
     @property
     def within_limit(self) -> bool:
-        """Whether the backend accepts it (:data:`MAX_ADJUSTMENT_M`)."""
-        return self.distance <= MAX_ADJUSTMENT_M
+        """Whether the backend accepts it (no farther than :attr:`limit_m`)."""
+        return self.distance <= self.limit_m
 
 
-def displacement(proposal: np.ndarray, adjusted: np.ndarray) -> Displacement:
-    """Distance and rotation angle between two (4,4) probe poses."""
+def displacement(proposal: np.ndarray, adjusted: np.ndarray, limit_m: float = MAX_ADJUSTMENT_M) -> Displacement:
+    """Distance and rotation angle between two (4,4) probe poses, against the backend's ``limit_m`` (m)."""
     a, b = np.asarray(proposal, float), np.asarray(adjusted, float)
     R = a[:3, :3].T @ b[:3, :3]
     angle = float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
-    return Displacement(float(np.linalg.norm(b[:3, 3] - a[:3, 3])), angle)
+    return Displacement(float(np.linalg.norm(b[:3, 3] - a[:3, 3])), angle, limit_m)
 
 
 class SkinAdjuster:

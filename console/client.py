@@ -24,9 +24,7 @@ from console.state import (
     SessionStatus,
     TargetState,
 )
-
-#: The files of a registration result (docs/conventions.md, "Registration result").
-RESULT_FILES = ("result.json", "mesh.ply", "labels.npz", "skeleton.json", "targets.json")
+from pipeline.spec import RESULT_FILES
 
 #: Sent as ``X-PIPG-Client``: the audit log then says the decision came from the 3D console.
 CLIENT_NAME = "viser-console"
@@ -96,6 +94,10 @@ class BackendClient:
 
     def _json(self, method: str, path: str, **kw: Any) -> Any:
         return self._request(method, path, **kw).json()
+
+    def spec(self) -> dict[str, Any]:
+        """``GET /api/spec``: the closed sets and limits the service uses (docs/protocol.md)."""
+        return self._json("GET", "/api/spec")
 
     # ------------------------------------------------------------------ session
 

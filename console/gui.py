@@ -24,7 +24,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from console import palette
-from console.adjust import MAX_ADJUSTMENT_M, SkinAdjuster, displacement
+from console.adjust import SkinAdjuster, displacement
 from console.scene import LAYERS, SessionScene
 from console.state import (
     LOW_CONFIDENCE_TITLE,
@@ -40,7 +40,7 @@ from pipeline.geometry import (
     matrix_to_wxyz,
     wxyz_to_matrix,
 )
-from pipeline.guidance import RULES
+from pipeline.spec import PLANE_TITLES
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +62,13 @@ class ConsoleActions(Protocol):
     """What the panel asks its owner to do; each returns a short message for the expert.
 
     Raising :class:`~console.state.ConsoleError` reports a refusal (shown as a red notification).
+
+    Attributes:
+        max_adjustment_m: The service's limit (m) on an adjusted pose's distance from its proposal
+            (``GET /api/spec``): the panel offers no approval beyond it.
     """
+
+    max_adjustment_m: float
 
     def approve(self, plane: str, T_world_probe: np.ndarray | None = None, override_reason: str | None = None) -> str: ...
 
@@ -72,8 +78,7 @@ class ConsoleActions(Protocol):
 
 
 def plane_title(plane: str) -> str:
-    rule = RULES.get(plane)
-    return rule.title if rule is not None else plane
+    return PLANE_TITLES.get(plane, plane)
 
 
 class SessionGui:
@@ -434,12 +439,12 @@ class SessionGui:
 
     def _show_adjustment(self, probe: np.ndarray) -> None:
         assert self._adjuster is not None
-        d = displacement(self._adjuster.proposal, probe)
+        d = displacement(self._adjuster.proposal, probe, self.actions.max_adjustment_m)
         self._adjusted = probe
-        self.scene.show_adjustment(probe, d.within_limit)
+        self.scene.show_adjustment(probe, d.within_limit, d.limit_m)
         moved = d.distance > 1e-4 or d.angle > 1e-3
         self.approve_adjusted_btn.disabled = not (moved and d.within_limit)
-        limit = "" if d.within_limit else f" — **beyond the {100 * MAX_ADJUSTMENT_M:.0f} cm limit**"
+        limit = "" if d.within_limit else f" — **beyond the {100 * d.limit_m:g} cm limit**"
         self.adjust_info.content = (
             f"Moved **{100 * d.distance:.1f} cm**, turned **{np.degrees(d.angle):.0f}°** from the proposal{limit}."
             if moved

@@ -44,6 +44,7 @@ from pipeline.anatomy import LINES, ThoracicSkeleton
 from pipeline.capture import Capture
 from pipeline.geometry import matrix_to_wxyz, transform_points
 from pipeline.registration import RegistrationResult
+from pipeline.spec import MAX_ADJUSTMENT_M
 
 #: Toggleable layers: name -> (root node, visible by default).
 LAYERS: Mapping[str, tuple[str, bool]] = {
@@ -450,13 +451,16 @@ class SessionScene:
 
     # ------------------------------------------------------------------ adjustment preview
 
-    def show_adjustment(self, T_world_probe: np.ndarray | None, within_limit: bool = True) -> None:
-        """Draw the adjusted probe (blue, or red beyond the backend's limit); None removes it."""
+    def show_adjustment(
+        self, T_world_probe: np.ndarray | None, within_limit: bool = True, limit_m: float = MAX_ADJUSTMENT_M
+    ) -> None:
+        """Draw the adjusted probe (blue, or red beyond the backend's limit, ``limit_m`` metres); None removes it."""
         with self._lock:
             self._remove_under("/adjust/probe", keep_root=False)
             if T_world_probe is not None:
                 color = (60, 140, 255) if within_limit else palette.STATE_COLORS["rejected"]
-                self._draw_probe("/adjust/probe", T_world_probe, color, "adjusted" if within_limit else "too far (> 5 cm)", opacity=0.85)
+                label = "adjusted" if within_limit else f"too far (> {100 * limit_m:g} cm)"
+                self._draw_probe("/adjust/probe", T_world_probe, color, label, opacity=0.85)
 
     def add_gizmo(self, T_world_skin: np.ndarray) -> Any:
         """Transform controls in the skin frame: slide in its x-y plane (on the skin), spin about its z (the normal)."""

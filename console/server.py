@@ -33,6 +33,7 @@ from console.scene import CameraPose, SessionScene
 from console.state import ConsoleError, JobStatus, SessionStatus
 from pipeline.capture import Capture, load_capture
 from pipeline.registration import load_result
+from pipeline.spec import MAX_ADJUSTMENT_M
 
 log = logging.getLogger(__name__)
 
@@ -73,6 +74,8 @@ class ConsoleServer:
         status: The last session status read.
         registration_id: The registration shown.
         errors: The last poll's error, if any (also shown in the panel).
+        max_adjustment_m: The service's limit (m) on an adjusted pose's distance from its proposal,
+            read from ``GET /api/spec`` at the first poll (until then the default of its setting).
     """
 
     def __init__(self, client: BackendClient, *, host: str = "127.0.0.1", port: int = 8081, poll_interval: float = 1.0,
@@ -92,6 +95,8 @@ class ConsoleServer:
         self.registration_id: str | None = None
         self.capture_id: str | None = None
         self.error: str | None = None
+        self.max_adjustment_m = MAX_ADJUSTMENT_M
+        self._spec_read = False
         self._cache = Path(tempfile.mkdtemp(prefix="pipg-console-"))
         self._lock = threading.RLock()
         self._stop = threading.Event()
@@ -167,6 +172,11 @@ class ConsoleServer:
         """One round: session status, new capture or registration, target decisions."""
         with self._lock:
             assert self.scene is not None and self.gui is not None
+            if not self._spec_read:
+                # Why from the service: the limit is its setting, so a panel that checked the default would
+                # offer approvals the service refuses (or refuse some it accepts).
+                self.max_adjustment_m = float(self.client.spec()["max_adjustment_m"])
+                self._spec_read = True
             status = self.client.session()
             self.status = status
             job = status.latest_job

@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import PipgError
-
-TARGET_STATES: tuple[str, ...] = ("proposed", "approved", "rejected")
+from pipeline.geometry import NotRigidError, check_rigid
+from pipeline.spec import TARGET_STATES
 
 #: The warning the panel and the page show above a low-confidence registration (the same words).
 LOW_CONFIDENCE_TITLE = "Low-confidence registration — check before approving"
@@ -27,11 +27,9 @@ class ConsoleError(PipgError):
 
 def _matrix(value: Any, what: str) -> np.ndarray:
     try:
-        T = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ConsoleError(f"{what} is not numeric") from None
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise ConsoleError(f"{what} must be a finite 4x4 matrix, got shape {T.shape}")
+        T = check_rigid(value, what)
+    except NotRigidError as e:
+        raise ConsoleError(str(e)) from None
     T.setflags(write=False)
     return T
 

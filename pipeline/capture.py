@@ -19,11 +19,10 @@ into place, so a failure never leaves a half-written capture behind.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
-import shutil
-import tempfile
 import zipfile
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
@@ -34,8 +33,9 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pipeline.atomic import replace_atomically, staging_directory
 from pipeline.errors import CaptureError
-from pipeline.geometry import ORTHONORMAL_TOL, rotation_error
+from pipeline.geometry import NotRigidError, check_rigid
 from pipeline.postures import POSTURES
 from pipeline.unpack import (
     DirectoryReadLimit,
@@ -258,14 +258,10 @@ def _check_array(name: str, a: Any, shape: tuple[int | None, ...], kind: str = "
 
 def _check_rigid(name: str, T: np.ndarray) -> None:
     _check_array(name, T, (4, 4))
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
-        raise CaptureError(f"{name}: last row must be [0, 0, 0, 1], got {T[3].tolist()}")
-    err = rotation_error(T[:3, :3])
-    if err > ORTHONORMAL_TOL:
-        raise CaptureError(
-            f"{name}: rotation part is not orthonormal with determinant +1 (error {err:.3g}); "
-            "T_world_camera must be a rigid transform"
-        )
+    try:
+        check_rigid(T, name)
+    except NotRigidError as e:
+        raise CaptureError(str(e)) from None
 
 
 def scene_extent(points: np.ndarray) -> float:
@@ -765,11 +761,11 @@ def save_capture(
     """
     validate_capture(capture, limits)
     dest = check_destination(path, overwrite=overwrite)
-    try:
-        tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
-    except OSError as e:
-        raise CaptureError(f"cannot write a capture in {dest.parent}: {e.strerror or e}") from None
-    try:
+    with contextlib.ExitStack() as stack:
+        try:
+            tmp = stack.enter_context(staging_directory(dest))
+        except OSError as e:
+            raise CaptureError(f"cannot write a capture in {dest.parent}: {e.strerror or e}") from None
         tree = tmp / "capture"
         tree.mkdir(mode=0o755)
         _write_tree(capture, tree, extras or {})
@@ -781,28 +777,8 @@ def save_capture(
                         zf.write(f, f.relative_to(tree).as_posix())
         else:
             staged = tree
-        _replace(staged, dest)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        replace_atomically(staged, dest)
     return dest
-
-
-def _replace(staged: Path, dest: Path) -> None:
-    """Move ``staged`` onto ``dest``; an existing ``dest`` is only removed once the new one is in place."""
-    if not dest.exists():
-        os.replace(staged, dest)
-        return
-    old = dest.with_name(f".{dest.name}.old-{os.getpid()}")
-    os.replace(dest, old)
-    try:
-        os.replace(staged, dest)
-    except OSError:
-        os.replace(old, dest)
-        raise
-    if old.is_dir():
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        old.unlink(missing_ok=True)
 
 
 def read_ground_truth(path: str | os.PathLike[str], name: str) -> bytes:

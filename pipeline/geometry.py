@@ -7,17 +7,104 @@ homogeneous transform mapping points from frame b to frame a; rotations are
 
 from __future__ import annotations
 
+from typing import Any, Literal
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-#: Tolerance on |RᵀR − I| (max abs entry) for a matrix to count as a rotation.
-ORTHONORMAL_TOL = 1e-4
+from pipeline.errors import PipgError
+
+#: The one tolerance of :func:`check_rigid` and :func:`check_rotation`: the largest entry of
+#: |RᵀR − I|, |det R − 1| and (for a 4x4) |last row − [0, 0, 0, 1]| a matrix may have.
+#: Why 1e-4: poses arrive as JSON or text with a few decimals and as float32 products of
+#: engines; 1e-4 accepts those roundings and still refuses any scale, shear or mirror a
+#: person could make (a 1% scale is an error of 2e-2).
+RIGID_TOL = 1e-4
+
+#: Which check a matrix failed (:attr:`NotRigidError.defect`).
+RigidDefect = Literal["numbers", "shape", "finite", "last_row", "rotation"]
+
+
+class NotRigidError(PipgError, ValueError):
+    """A matrix given as a rotation or a rigid transform is not one.
+
+    One error type for every boundary (capture, data channel, HTTP, store, console),
+    each of which converts it into its own error with the same message.
+
+    Attributes:
+        name: The field the matrix came from, as the message names it.
+        defect: Which check failed, for callers that add advice (e.g. about left-handed frames).
+    """
+
+    def __init__(self, message: str, name: str, defect: RigidDefect):
+        super().__init__(message)
+        self.name = name
+        self.defect = defect
 
 
 def rotation_error(R: np.ndarray) -> float:
     """How far a (3,3) matrix is from a proper rotation: max |RᵀR − I| and |det − 1|."""
     R = np.asarray(R, dtype=np.float64)
     return float(max(np.abs(R.T @ R - np.eye(3)).max(), abs(np.linalg.det(R) - 1.0)))
+
+
+def _finite_matrix(value: Any, name: str, size: int) -> np.ndarray:
+    """``value`` as a finite float64 (size,size) array, or :class:`NotRigidError` naming ``name``."""
+    not_numeric = f"{name} is not numeric: it must be a {size}x{size} matrix of numbers"
+    if isinstance(value, np.ndarray) and value.dtype.kind == "c":  # float64 would silently drop the imaginary part
+        raise NotRigidError(f"{not_numeric}, got complex ones", name, "numbers")
+    try:
+        M = np.array(value, dtype=np.float64)  # a copy: the caller's array stays the caller's
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer beyond float64
+        raise NotRigidError(not_numeric, name, "numbers") from None
+    if M.shape != (size, size):
+        raise NotRigidError(f"{name} must be a {size}x{size} matrix, got shape {M.shape}", name, "shape")
+    if not np.isfinite(M).all():
+        bad = int(M.size - np.count_nonzero(np.isfinite(M)))
+        raise NotRigidError(f"{name} has {bad} non-finite entries (NaN or inf)", name, "finite")
+    return M
+
+
+def _check_proper_rotation(R: np.ndarray, name: str, part: str) -> None:
+    err = rotation_error(R)
+    if err > RIGID_TOL:
+        raise NotRigidError(
+            f"{name}: {part} is not orthonormal with determinant +1, i.e. not a proper rotation "
+            f"(error {err:.2g}, tolerance {RIGID_TOL:g})",
+            name,
+            "rotation",
+        )
+
+
+def check_rotation(R: Any, name: str) -> np.ndarray:
+    """``R`` as a (3,3) float64 proper rotation (a new array), within :data:`RIGID_TOL`.
+
+    Raises:
+        NotRigidError: naming ``name`` and what is wrong (not numbers, shape, non-finite,
+            not orthonormal with determinant +1).
+    """
+    R = _finite_matrix(R, name, 3)
+    _check_proper_rotation(R, name, "not a rotation: it")
+    return R
+
+
+def check_rigid(T: Any, name: str) -> np.ndarray:
+    """``T`` as a (4,4) float64 rigid transform (a new array), within :data:`RIGID_TOL`.
+
+    Rigid: a proper rotation (orthonormal, determinant +1: no scale, shear or mirror) and
+    a last row of [0, 0, 0, 1]. Every place that accepts a pose checks it here, so they
+    agree on what a pose is and say the same thing when it is not one.
+
+    Raises:
+        NotRigidError: naming ``name`` and what is wrong (not numbers, shape, non-finite,
+            last row, rotation part).
+    """
+    T = _finite_matrix(T, name, 4)
+    if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > RIGID_TOL:
+        message = f"{name}: not a rigid transform: last row must be [0, 0, 0, 1], got {T[3].tolist()}"
+        raise NotRigidError(message, name, "last_row")
+    _check_proper_rotation(T[:3, :3], name, "not a rigid transform: its rotation part")
+    return T
 
 
 def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -19,12 +19,9 @@ from types import MappingProxyType
 
 import numpy as np
 
-#: Every posture PIPG knows (docs/conventions.md).
-POSTURES: tuple[str, ...] = ("supine", "left_lateral", "right_lateral", "prone", "semi_recumbent", "seated", "standing")
-#: Lying flat on a support: the trunk within about 20° of horizontal.
-LYING_POSTURES: tuple[str, ...] = ("supine", "left_lateral", "right_lateral", "prone")
-#: Trunk raised or upright.
-RAISED_POSTURES: tuple[str, ...] = ("semi_recumbent", "seated", "standing")
+# The names live in the light spec (no numpy), so that the service's schema needs nothing heavy.
+from pipeline.spec import LYING_POSTURES, POSTURES, RAISED_POSTURES
+
 #: What each posture normally rests on.
 SUPPORTS: Mapping[str, str] = MappingProxyType(
     {"supine": "bed", "left_lateral": "bed", "right_lateral": "bed", "prone": "bed", "semi_recumbent": "bed", "seated": "chair", "standing": "floor"}

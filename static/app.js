@@ -11,23 +11,9 @@
 // this page agree after the next poll.
 "use strict";
 
-// Plane titles (pipeline.guidance.RULES; tests/console/test_static.py keeps them equal).
-const PLANE_TITLES = {
-  plax: "Parasternal long axis",
-  psax: "Parasternal short axis",
-  a4c: "Apical four-chamber",
-  sc4c: "Subcostal four-chamber",
-  sc_ivc: "Subcostal inferior vena cava",
-  ssn: "Suprasternal notch",
-  lung_r_ant_upper: "Right anterior upper lung (upper BLUE point)",
-  lung_r_ant_lower: "Right anterior lower lung (lower BLUE point)",
-  lung_l_ant_upper: "Left anterior upper lung (upper BLUE point)",
-  lung_l_ant_lower: "Left anterior lower lung (lower BLUE point)",
-  lung_r_lat: "Right lateral lung (phrenic point)",
-  lung_l_lat: "Left lateral lung (phrenic point)",
-  lung_r_cpa: "Right costophrenic angle (PLAPS point)",
-  lung_l_cpa: "Left costophrenic angle (PLAPS point)",
-};
+// Plane -> title, from the service's GET /api/spec (pipeline.spec.PLANE_TITLES): read before the
+// first target list is drawn, so that the page holds no copy of its own.
+const planeTitles = {};
 const ROLES = ["fpv", "ultrasound"];
 // The service's limit on an override reason (backend.quality.MAX_OVERRIDE_REASON).
 const MAX_OVERRIDE_REASON = 500;
@@ -227,7 +213,7 @@ function renderTargets(doc) {
     const busy = state.busy.has(t.plane);
     const canApprove = !busy && !(t.state === "approved");
     const canReject = !busy && t.state !== "rejected";
-    const title = PLANE_TITLES[t.plane] || t.landmark || "";
+    const title = planeTitles[t.plane] || t.landmark || "";
     return `<tr data-plane="${escapeHtml(t.plane)}" data-state="${escapeHtml(t.state)}" title="${escapeHtml(t.rule || "")}">
       <td><span class="plane-name">${escapeHtml(t.plane)}</span> ${stateCell(t)}<span class="plane-title">${escapeHtml(title)}</span></td>
       <td class="actions">
@@ -453,6 +439,17 @@ async function validateToken() {
   }
 }
 
+// The spec (GET /api/spec, docs/protocol.md) names the planes' titles. Without it the page still
+// works: a row shows its landmark instead of its title.
+async function loadSpec() {
+  try {
+    const spec = await api("/api/spec");
+    for (const p of spec.planes) planeTitles[p.plane] = p.title;
+  } catch (e) {
+    toast(`Could not read the service's spec (${e.message}): plane titles are missing`, true);
+  }
+}
+
 async function main() {
   if (!cfg.session || !cfg.token) {
     showSetupError("This page needs <code>?session=…&amp;token=…</code>: open the URL that <code>pipg demo</code> printed.");
@@ -461,6 +458,7 @@ async function main() {
   const audit = await validateToken();
   if (audit === null) return;
   $("setup-error").hidden = true;
+  await loadSpec();
   renderAudit(audit.entries || []);
   embedScene();
   pollSession();

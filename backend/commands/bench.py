@@ -16,7 +16,7 @@ DEFAULT_OUT = "bench-report"
 def register(sub: argparse._SubParsersAction) -> None:
     from pipeline.benchmark import BENCH_POSTURES, PLANE_SETS
     from pipeline.benchmark.config import PUSH_DIRECTIONS
-    from pipeline.registration import MODES
+    from pipeline.spec import MODES, PRIORS
     from pipeline.synthetic.hmr import HMRConfig
 
     hmr = HMRConfig()
@@ -45,7 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--postures", nargs="+", choices=BENCH_POSTURES, default=["supine", "left_lateral"], help="default: supine left_lateral")
     p.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES), help="registration configurations (default: all three)")
     p.add_argument(
-        "--priors", choices=("auto", "capture", "pointcloud"), default="auto",
+        "--priors", choices=PRIORS, default="auto",
         help="auto: the simulated mesh-recovery priors (default); pointcloud: the prior-free start (use --modes full)",
     )  # fmt: skip
     p.add_argument("--preset", default=None, help="simulator preset: default (paper-like) or small (fast); --quick: small")

@@ -8,7 +8,7 @@ from backend.commands.arg_types import non_negative_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from pipeline.registration import MODES
+    from pipeline.spec import MODES
 
     p = sub.add_parser("register", help="register a capture: fitted body, skeleton and probe targets")
     p.add_argument("capture", help="capture directory or .zip")

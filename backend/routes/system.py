@@ -1,14 +1,16 @@
-"""``GET /api/health``: the one endpoint without a token."""
+"""``GET /api/health`` and ``GET /api/spec``: the endpoints without a token."""
 
 from __future__ import annotations
 
 import time
 from importlib.metadata import PackageNotFoundError, version
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 
 from backend.routes import ApiRoute
-from backend.schemas import Health
+from backend.schemas import Health, PlaneSpec, Spec
+from backend.settings import Settings
+from pipeline import spec
 
 router = APIRouter(tags=["system"], route_class=ApiRoute)
 
@@ -23,3 +25,24 @@ def _version() -> str:
 @router.get("/api/health", response_model=Health, summary="Liveness check (no token)")
 async def health() -> Health:
     return Health(version=_version(), time=time.time())
+
+
+@router.get("/api/spec", response_model=Spec, summary="The modes, postures, planes, states and limits in use")
+async def get_spec(request: Request) -> Spec:
+    """What clients would otherwise copy by hand: the expert page takes its plane titles from here.
+
+    Open, as the health check is: it names nothing of a patient or a session.
+    """
+    settings: Settings = request.app.state.settings
+    return Spec(
+        modes=list(spec.MODES),
+        priors=list(spec.PRIORS),
+        presets=list(spec.PRESETS),
+        default_preset=spec.DEFAULT_PRESET,
+        postures=list(spec.POSTURES),
+        planes=[PlaneSpec(plane=p, title=t) for p, t in spec.PLANE_TITLES.items()],
+        job_states=list(spec.JOB_STATES),
+        target_states=list(spec.TARGET_STATES),
+        result_files=list(spec.RESULT_FILES),
+        max_adjustment_m=settings.max_adjustment_m,
+    )

@@ -8,7 +8,6 @@ from fastapi.responses import FileResponse
 from backend.approvals import ApprovalError, TargetState
 from backend.auth import Principal, client_name, require_role
 from backend.context import AppContext, get_context
-from backend.registrations import RESULT_FILES
 from backend.routes import AUTH_ERRORS, DISK_FULL, ApiRoute
 from backend.schemas import (
     ApprovalInfo,
@@ -23,6 +22,7 @@ from backend.schemas import (
     TargetInfo,
     TargetList,
 )
+from pipeline.spec import RESULT_FILES
 
 router = APIRouter(tags=["targets"], route_class=ApiRoute)
 

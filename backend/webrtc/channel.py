@@ -180,25 +180,20 @@ class MessageChannel:
             raise AckTimeout(f"no ack for {message.TYPE} #{seq}") from None
 
     async def drain(self, timeout: float = 2.0) -> bool:
-        """Wait until everything sent so far has reached the peer; returns False on timeout.
+        """Wait until everything sent so far has reached the peer; returns False on timeout or when closed.
 
         Why: ``RTCPeerConnection.close()`` aborts the SCTP association, dropping messages
         still queued, e.g. the ack of the last approval before a client exits. aiortc has
-        no public flush, so this waits for the channel's buffer and the SCTP transport's
-        queues (chunks not yet sent or not yet acknowledged by the peer) to empty.
+        no public flush (``bufferedAmount`` falls as soon as a message is queued for SCTP, not
+        when the peer has it), so the peer is asked: it acks a ``ping`` on receipt, and the
+        channel is ordered and reliable, so that ack means every earlier message arrived too.
+        Messages sent while waiting (a stream of camera poses) do not hold it up.
         """
-        deadline = asyncio.get_running_loop().time() + timeout
-        while True:
-            dc = self._dc
-            if dc is None or dc.readyState != "open":
-                return False
-            sctp = getattr(dc, "transport", None)
-            queues = [getattr(sctp, q, ()) for q in ("_data_channel_queue", "_outbound_queue", "_sent_queue")]
-            if dc.bufferedAmount == 0 and not any(len(q) for q in queues):
-                return True
-            if asyncio.get_running_loop().time() > deadline:
-                return False
-            await asyncio.sleep(0.02)
+        try:
+            await self.request(Ping(), timeout)
+        except (ChannelClosed, AckTimeout):
+            return False
+        return True
 
     def close(self) -> None:
         """Stop: pending requests fail with :class:`ChannelClosed`. Idempotent."""

@@ -167,7 +167,9 @@ def _end_remote_track(track: MediaStreamTrack) -> None:
     decoder thread, which exists once the connection was established. A peer closed
     before that (it never connected) would leave the track, and the MediaRelay task
     reading it, waiting forever; queueing the end marker ourselves releases them.
-    Harmless if the track already ended: the marker is then never read.
+    Harmless if the track already ended: the marker is then never read. No public API
+    does this (``stop()`` leaves a ``recv()`` already waiting on the queue blocked), so
+    this is the one place that reads aiortc's private ``_queue``, and skips it if absent.
     """
     queue = getattr(track, "_queue", None)
     if queue is not None and track.readyState == "live":

@@ -27,7 +27,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from pipeline.errors import PipgError
-from pipeline.geometry import ORTHONORMAL_TOL, rotation_error
+from pipeline.geometry import NotRigidError, RigidDefect, check_rigid
 
 #: Video track roles, in the default m-line order of the headset's offer.
 TRACK_ROLES: tuple[str, ...] = ("fpv", "ultrasound")
@@ -45,6 +45,14 @@ class ProtocolError(PipgError):
         self.seq = seq
 
 
+#: What a headset developer should do about each defect of a pose (appended to the message).
+_RIGID_ADVICE: dict[RigidDefect, str] = {
+    "numbers": " (row-major nested lists)",
+    "shape": " (row-major nested lists)",
+    "rotation": "; a left-handed (Unity) matrix must be converted to W first (docs/protocol.md, 'Frames')",
+}
+
+
 def rigid_transform(name: str, value: Any) -> np.ndarray:
     """(4,4) float64 rigid transform (proper rotation, last row 0 0 0 1) from JSON.
 
@@ -54,22 +62,9 @@ def rigid_transform(name: str, value: Any) -> np.ndarray:
         ProtocolError: naming ``name`` and what is wrong with it.
     """
     try:
-        T = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer beyond float64
-        raise ProtocolError(f"{name} must be a 4x4 matrix of numbers (row-major nested lists)") from None
-    if T.shape != (4, 4):
-        raise ProtocolError(f"{name} must be a 4x4 matrix (row-major nested lists), got shape {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise ProtocolError(f"{name} has non-finite entries")
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
-        raise ProtocolError(f"{name}: last row must be [0, 0, 0, 1], got {T[3].tolist()}")
-    err = rotation_error(T[:3, :3])
-    if err > ORTHONORMAL_TOL:
-        raise ProtocolError(
-            f"{name}: rotation part is not a proper rotation (error {err:.2g}); a left-handed (Unity) "
-            "matrix must be converted to W first (docs/protocol.md, 'Frames')"
-        )
-    return T
+        return check_rigid(value, name)
+    except NotRigidError as e:
+        raise ProtocolError(f"{e}{_RIGID_ADVICE.get(e.defect, '')}") from None
 
 
 _rigid = rigid_transform

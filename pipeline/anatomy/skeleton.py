@@ -33,7 +33,7 @@ import numpy as np
 
 from pipeline.body import PosedBody
 from pipeline.errors import PipgError
-from pipeline.geometry import rotation_error
+from pipeline.geometry import NotRigidError, check_rigid
 
 SKELETON_FORMAT = "pipg-skeleton"
 SKELETON_VERSION = 1
@@ -128,11 +128,10 @@ class ThoracicSkeleton:
         missing = [n for n in REQUIRED_LANDMARKS if n not in lm]
         if missing:
             raise AnatomyError(f"skeleton lacks the landmarks {', '.join(missing)}")
-        T = np.array(self.T_world_thorax, dtype=np.float64)
-        if T.shape != (4, 4) or not np.isfinite(T).all():
-            raise AnatomyError(f"T_world_thorax must be a finite 4x4 matrix, got shape {T.shape}")
-        if rotation_error(T[:3, :3]) > 1e-4 or not np.allclose(T[3], [0, 0, 0, 1]):
-            raise AnatomyError("T_world_thorax is not a rigid transform (its rotation is not orthonormal)")
+        try:
+            T = check_rigid(self.T_world_thorax, "T_world_thorax")
+        except NotRigidError as e:
+            raise AnatomyError(str(e)) from None
         nm = {}
         for k, v in dict(self.normals).items():
             if k not in lm:
@@ -249,7 +248,7 @@ class SkeletonBackend(Protocol):
     """A way to fit a :class:`ThoracicSkeleton` to a posed body.
 
     The parametric backend is the embedded default; a SKEL backend (licensed model files) can
-    implement the same method and be passed to :func:`fit_thoracic_skeleton`.
+    implement the same method and be passed to :func:`pipeline.anatomy.fit_thoracic_skeleton`.
     """
 
     name: str
@@ -258,19 +257,3 @@ class SkeletonBackend(Protocol):
         """The skeleton of ``body`` (vertices, joints and part labels in W)."""
         ...
 
-
-def fit_thoracic_skeleton(body: PosedBody, backend: SkeletonBackend | None = None) -> ThoracicSkeleton:
-    """Fit the thoracic skeleton to a registered body.
-
-    Args:
-        body: The fitted body in W (any body model with the canonical joints and part labels).
-        backend: How to fit; default :class:`~pipeline.anatomy.parametric.ParametricThorax`.
-
-    Raises:
-        AnatomyError: when the body lacks the trunk surface or the joints the fit needs.
-    """
-    if backend is None:
-        from pipeline.anatomy.parametric import ParametricThorax
-
-        backend = ParametricThorax()
-    return backend.fit(body)

@@ -16,6 +16,7 @@ import numpy as np
 from pipeline.errors import PipgError
 from pipeline.guidance import PLANES, planes_for
 from pipeline.registration import MODES
+from pipeline.spec import PRIORS
 from pipeline.synthetic.generate import PRESETS, SynthConfig, preset
 
 #: Postures the benchmark can simulate (docs/conventions.md).
@@ -158,8 +159,8 @@ class BenchConfig:
             raise BenchError(f"postures must be distinct names from {', '.join(BENCH_POSTURES)}, got {list(self.postures)}")
         if not self.modes:
             raise BenchError("name at least one registration mode")
-        if self.priors not in ("auto", "capture", "pointcloud"):
-            raise BenchError(f"priors must be auto, capture or pointcloud, got {self.priors!r}")
+        if self.priors not in PRIORS:
+            raise BenchError(f"priors must be {', '.join(PRIORS[:-1])} or {PRIORS[-1]}, got {self.priors!r}")
         if self.priors == "pointcloud" and "rgb_only" in self.modes:
             raise BenchError("rgb_only fits RGB priors alone; with priors pointcloud run --modes full (or icp_only)")
         bad = [m for m in self.modes if m not in MODES]

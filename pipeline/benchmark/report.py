@@ -24,6 +24,7 @@ from pipeline.benchmark.cohort import CohortRun
 from pipeline.benchmark.config import BenchError
 from pipeline.benchmark.paper import PAPER_TABLE1, PAPER_TABLE2
 from pipeline.benchmark.summary import GIB, METRICS, Row, Stat, Summary, summarize
+from pipeline.jsonsafe import json_safe
 
 REPORT_FORMAT = "pipg-bench"
 REPORT_VERSION = 1
@@ -113,26 +114,9 @@ def environment() -> dict[str, Any]:
     }
 
 
-def _clean(x: Any) -> Any:
-    """JSON-safe copy: NaN and infinities become null, numpy scalars and tuples plain values."""
-    if isinstance(x, Mapping):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _clean(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
-
-
 def report_json(run: CohortRun, summary: Summary, context: Mapping[str, Any]) -> dict[str, Any]:
     """The ``report.json`` document (per-plane values in metres and radians, the summary in mm and degrees)."""
-    return _clean(
+    return json_safe(
         {
             "format": REPORT_FORMAT,
             "version": REPORT_VERSION,
@@ -386,7 +370,7 @@ def markdown(run: CohortRun, summary: Summary, context: Mapping[str, Any], figur
         "## Machine, versions, configuration",
         "",
         "```json",
-        json.dumps(_clean({"environment": env, "config": cfg.to_json(), **{k: v for k, v in context.items() if k not in ("environment",)}}), indent=1),
+        json.dumps(json_safe({"environment": env, "config": cfg.to_json(), **{k: v for k, v in context.items() if k not in ("environment",)}}), indent=1),
         "```",
         "",
     ]

@@ -19,6 +19,7 @@ from pipeline.benchmark.cohort import CohortRun, ModeRun
 from pipeline.benchmark.config import METRICS
 from pipeline.benchmark.metrics import CONTACT_METHODS, PlaneScore
 from pipeline.benchmark.paper import PAPER_MODE_LABELS, PAPER_TABLE1, PAPER_TABLE2, PAPER_TORSO
+from pipeline.jsonsafe import json_safe
 
 POSTURE_LABELS: dict[str, str] = {
     "supine": "Supine position",
@@ -49,7 +50,7 @@ class Stat:
         return Stat(len(v), float(v.mean()), sd, float(np.median(v)), float(v.min()), float(v.max()))
 
     def to_json(self) -> dict[str, float | int | None]:
-        return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in self.__dict__.items()}
+        return json_safe(self.__dict__)
 
 
 @dataclass(frozen=True)

@@ -27,6 +27,7 @@ from pipeline.body.parts import (
     TORSO_PARTS,
 )
 from pipeline.body.smplx_body import SMPLX_DIR_VARIABLE, SmplxBody, find_smplx_file
+from pipeline.errors import BodyModelError
 
 BODY_MODELS = ("anny", "smplx")
 
@@ -37,8 +38,6 @@ def load_body_model(name: str = "anny", **options: object) -> BodyModel:
     Raises:
         BodyModelError: for an unknown name or missing SMPL-X files.
     """
-    from pipeline.errors import BodyModelError
-
     if name == "anny":
         return shared_anny(tuple(options.get("local_changes", ())))  # type: ignore[arg-type]
     if name == "smplx":

@@ -23,16 +23,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.geometry import NotRigidError, check_rigid, check_rotation
 from pipeline.guidance.rules import GuidanceError
 
 
 def _rot(R: np.ndarray, what: str) -> np.ndarray:
-    R = np.asarray(R, dtype=np.float64)
-    if R.shape == (4, 4):
-        R = R[:3, :3]
-    if R.shape != (3, 3) or not np.isfinite(R).all():
-        raise GuidanceError(f"{what} must be a finite 3x3 rotation or 4x4 transform, got shape {R.shape}")
-    return R
+    """The (3,3) rotation of a rotation or a rigid (4,4) pose, or :class:`GuidanceError` saying why not."""
+    try:
+        return check_rigid(R, what)[:3, :3] if np.shape(R) == (4, 4) else check_rotation(R, what)
+    except NotRigidError as e:
+        if e.defect != "shape":
+            raise GuidanceError(str(e)) from None
+        raise GuidanceError(f"{what} must be a 3x3 rotation or a 4x4 transform, got shape {np.shape(R)}") from None
+    except ValueError:  # np.shape of ragged nested lists
+        raise GuidanceError(f"{what} must be a 3x3 rotation or a 4x4 transform of numbers") from None
 
 
 def _unit(v: np.ndarray, what: str) -> np.ndarray:
@@ -97,9 +101,10 @@ def thorax_from_sternal_probe(T_world_probe: np.ndarray, marker: str = "cranial"
     sternum with the marker ``"cranial"`` (+y of the thorax) or ``"caudal"``; its view-plane normal is
     then the thorax's ∓x. The origin is the probe's.
     """
-    T = np.asarray(T_world_probe, dtype=np.float64)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise GuidanceError("T_world_probe must be a finite 4x4 transform")
+    try:
+        T = check_rigid(T_world_probe, "T_world_probe")
+    except NotRigidError as e:
+        raise GuidanceError(str(e)) from None
     if marker == "cranial":
         flip = np.diag([-1.0, 1.0, -1.0])
     elif marker == "caudal":

@@ -34,7 +34,7 @@ import numpy as np
 from pipeline.anatomy import ThoracicSkeleton, body_surface
 from pipeline.anatomy.surface import BodySurface
 from pipeline.body import PosedBody
-from pipeline.geometry import ORTHONORMAL_TOL, matrix_to_wxyz, normalize, orthonormalize, rotation_error
+from pipeline.geometry import NotRigidError, check_rigid, matrix_to_wxyz, normalize, orthonormalize
 from pipeline.guidance.rules import DEFAULT_PRESET, RULES, Aim, GuidanceError, ScanPlaneRule, planes_for
 
 #: Radius (m) over which the skin normal is averaged: about half a phased-array footprint.
@@ -75,11 +75,10 @@ class ProbeTarget:
     surface_normal: np.ndarray
 
     def __post_init__(self) -> None:
-        T = np.array(self.T_world_probe, dtype=np.float64)
-        if T.shape != (4, 4) or not np.isfinite(T).all():
-            raise GuidanceError(f"target {self.plane!r}: T_world_probe must be a finite 4x4 matrix")
-        if rotation_error(T[:3, :3]) > ORTHONORMAL_TOL or not np.allclose(T[3], [0, 0, 0, 1]):
-            raise GuidanceError(f"target {self.plane!r}: T_world_probe is not a rigid transform")
+        try:
+            T = check_rigid(self.T_world_probe, f"target {self.plane!r}: T_world_probe")
+        except NotRigidError as e:
+            raise GuidanceError(str(e)) from None
         n = np.array(self.surface_normal, dtype=np.float64).reshape(-1)
         if n.shape != (3,):
             raise GuidanceError(f"target {self.plane!r}: surface_normal must be a 3-vector")

@@ -81,24 +81,7 @@ import numpy as np
 
 from pipeline.errors import PipgError
 from pipeline.postures import POSTURES
-
-#: Scan planes in the conventions' order.
-PLANES: tuple[str, ...] = (
-    "plax",
-    "psax",
-    "a4c",
-    "sc4c",
-    "sc_ivc",
-    "ssn",
-    "lung_r_ant_upper",
-    "lung_r_ant_lower",
-    "lung_l_ant_upper",
-    "lung_l_ant_lower",
-    "lung_r_lat",
-    "lung_l_lat",
-    "lung_r_cpa",
-    "lung_l_cpa",
-)
+from pipeline.spec import DEFAULT_PRESET, PLANE_TITLES, PLANES, PRESETS
 
 
 class GuidanceError(PipgError, ValueError):
@@ -265,7 +248,6 @@ _CARDIAC_NOT_OFFERED = (("prone", _PRONE_PRECORDIUM),)
 
 def _lung(
     plane: str,
-    title: str,
     landmarks: tuple[tuple[str, float], ...],
     site: str,
     source: str,
@@ -274,7 +256,7 @@ def _lung(
 ) -> ScanPlaneRule:
     return ScanPlaneRule(
         plane=plane,
-        title=title,
+        title=PLANE_TITLES[plane],
         landmarks=landmarks,
         beam_toward=None,
         beam_tilt=0.0,
@@ -301,7 +283,6 @@ def _side_rules(side: str) -> list[ScanPlaneRule]:
     return [
         _lung(
             f"lung_{s}_ant_upper",
-            f"{name.capitalize()} anterior upper lung (upper BLUE point)",
             ((f"ics2_{side}_midclavicular", 1.0),),
             f"{name} 2nd intercostal space, midclavicular line",
             _BLUE + ": the upper BLUE point lies in the middle of the upper hand placed below the clavicle",
@@ -310,7 +291,6 @@ def _side_rules(side: str) -> list[ScanPlaneRule]:
         ),
         _lung(
             f"lung_{s}_ant_lower",
-            f"{name.capitalize()} anterior lower lung (lower BLUE point)",
             ((f"ics5_{side}_midclavicular", 0.5), (f"ics5_{side}_anterior_axillary", 0.5)),
             f"{name} 5th intercostal space between the midclavicular and anterior axillary lines",
             _BLUE + ": the lower BLUE point lies in the middle of the lower palm",
@@ -324,7 +304,7 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
     r = [
         ScanPlaneRule(
             plane="plax",
-            title="Parasternal long axis",
+            title=PLANE_TITLES["plax"],
             landmarks=_PLAX_SITE,
             beam_toward=Aim(line="spine"),
             beam_tilt=None,
@@ -339,7 +319,7 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
         ),
         ScanPlaneRule(
             plane="psax",
-            title="Parasternal short axis",
+            title=PLANE_TITLES["psax"],
             landmarks=_PLAX_SITE,
             beam_toward=Aim(line="spine"),
             beam_tilt=None,
@@ -353,7 +333,7 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
         ),
         ScanPlaneRule(
             plane="a4c",
-            title="Apical four-chamber",
+            title=PLANE_TITLES["a4c"],
             landmarks=(("pmi", 1.0),),
             beam_toward=Aim(landmark="right_acromion"),
             beam_tilt=_deg(30.0),
@@ -368,7 +348,7 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
         ),
         ScanPlaneRule(
             plane="sc4c",
-            title="Subcostal four-chamber",
+            title=PLANE_TITLES["sc4c"],
             landmarks=(("subxiphoid", 1.0),),
             beam_toward=Aim(landmark="left_acromion"),
             beam_tilt=_deg(75.0),
@@ -390,7 +370,7 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
         ),
         ScanPlaneRule(
             plane="sc_ivc",
-            title="Subcostal inferior vena cava",
+            title=PLANE_TITLES["sc_ivc"],
             landmarks=(("subxiphoid", 1.0),),
             beam_toward=CEPHALAD,
             beam_tilt=_deg(30.0),
@@ -409,7 +389,7 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
         ),
         ScanPlaneRule(
             plane="ssn",
-            title="Suprasternal notch",
+            title=PLANE_TITLES["ssn"],
             landmarks=(("jugular_notch", 1.0),),
             beam_toward=CAUDAL,
             beam_tilt=_deg(60.0),
@@ -431,7 +411,6 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
         r.append(
             _lung(
                 f"lung_{s}_lat",
-                f"{side.capitalize()} lateral lung (phrenic point)",
                 ((f"lung_border_{side}_midaxillary", 1.0),),
                 f"{side} midaxillary line at the lower lung border (8th rib)",
                 _BLUE
@@ -444,7 +423,6 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
         r.append(
             _lung(
                 f"lung_{s}_cpa",
-                f"{side.capitalize()} costophrenic angle (PLAPS point)",
                 ((f"lung_border_{side}_posterior_axillary", 1.0),),
                 f"{side} posterior axillary line at the lower lung border (9th rib), over the costophrenic recess",
                 _BLUE + ": the costophrenic recess lies at the lower lung border on the posterior axillary line; "
@@ -492,6 +470,8 @@ _OMISSIONS: dict[str, dict[str, dict[str, str]]] = {
     },
     "all": {p: _NOTHING_MORE for p in POSTURES},  # by definition: nothing beyond the rules' own reasons
 }
+if tuple(_OMISSIONS) != PRESETS:  # the spec names the presets a request may choose, in this order
+    raise GuidanceError(f"availability presets {list(_OMISSIONS)} differ from pipeline.spec.PRESETS {list(PRESETS)}")
 for _name, _by_posture in _OMISSIONS.items():
     if set(_by_posture) != set(POSTURES):
         _missing = sorted(set(POSTURES) - set(_by_posture))
@@ -540,7 +520,6 @@ def _offered(omit: Mapping[str, Mapping[str, str]]) -> Mapping[str, tuple[str, .
 AVAILABILITY_PRESETS: Mapping[str, Mapping[str, tuple[str, ...]]] = MappingProxyType(
     {name: _offered(omit) for name, omit in PRESET_OMISSIONS.items()}
 )
-DEFAULT_PRESET = "paper"
 
 
 def rule_landmarks(planes: tuple[str, ...] = PLANES) -> frozenset[str]:

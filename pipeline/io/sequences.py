@@ -23,7 +23,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import CaptureError
-from pipeline.geometry import ORTHONORMAL_TOL, rotation_error
+from pipeline.geometry import NotRigidError, check_rigid
 
 #: TUM RGB-D's Freiburg 1 colour-camera intrinsics (fx, fy, cx, cy), for 640x480
 #: images; its distortion (|k1| ~ 0.26) is ignored, as TUM's own tools do.
@@ -279,13 +279,10 @@ def _plain_poses(path: Path) -> list[np.ndarray]:
         where = f"poses.txt:{lineno}"
         if len(words) != 16:
             raise CaptureError(f"{where}: expected 16 numbers (a row-major 4x4 T_world_camera), got {len(words)}")
-        T = np.array([_number(where, w) for w in words]).reshape(4, 4)
-        if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
-            raise CaptureError(f"{where}: last row must be 0 0 0 1, got {T[3].tolist()}")
-        err = rotation_error(T[:3, :3])
-        if err > ORTHONORMAL_TOL:
-            raise CaptureError(f"{where}: rotation part is not orthonormal with determinant +1 (error {err:.3g})")
-        poses.append(T)
+        try:
+            poses.append(check_rigid(np.array([_number(where, w) for w in words]).reshape(4, 4), where))
+        except NotRigidError as e:
+            raise CaptureError(str(e)) from None
     return poses
 
 

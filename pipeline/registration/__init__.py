@@ -1,4 +1,4 @@
-"""Patient registration: priors → fusion → depth-constrained ICP → segmentation → body fit,
+"""Patient registration: priors → depth-constrained ICP → fusion → prior fit → segmentation → body fit,
 then the thoracic skeleton and the probe targets (paper, Methods).
 
 ``register(capture)`` runs it all and returns a :class:`RegistrationResult`;
@@ -16,7 +16,6 @@ from pipeline.capture import Capture
 from pipeline.guidance import place_probes
 from pipeline.progress import ProgressCallback
 from pipeline.registration.config import (
-    MODES,
     FitConfig,
     ICPConfig,
     PriorFitConfig,
@@ -24,8 +23,11 @@ from pipeline.registration.config import (
     SegmentationConfig,
 )
 from pipeline.registration.pipeline import BodyRegistration, estimate_posture, register_body
-from pipeline.registration.priors import PriorProvider, RegistrationError, ViewPrior, get_provider, register_provider
+from pipeline.registration.errors import RegistrationError
+from pipeline.registration.priors import PriorProvider, ViewPrior
+from pipeline.registration.providers import get_provider, provider_names, register_provider
 from pipeline.registration.result import RegistrationResult, ResultError, load_result
+from pipeline.spec import MODES
 
 # Share of the whole run taken by the registration stages (the rest: anatomy and guidance).
 _BODY_SHARE = 0.95
@@ -96,6 +98,7 @@ __all__ = [
     "estimate_posture",
     "get_provider",
     "load_result",
+    "provider_names",
     "register",
     "register_body",
     "register_provider",

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from typing import Any
 
-#: The paper's ablation (Table 2): "rgb_only" fits the fused priors alone; "icp_only" fits them
-#: after the depth-constrained ICP (the point cloud corrects their depth, nothing more: no
-#: body-part-segmented points P_bparts); "full" also fits the segmented point cloud.
-Mode = Literal["full", "icp_only", "rgb_only"]
-MODES: tuple[str, ...] = ("full", "icp_only", "rgb_only")
+# The paper's ablation (Table 2), pipeline.spec.MODES: "rgb_only" fits the fused priors alone;
+# "icp_only" fits them after the depth-constrained ICP (the point cloud corrects their depth, nothing
+# more: no body-part-segmented points P_bparts); "full" also fits the segmented point cloud.
+from pipeline.spec import Mode
 
 
 @dataclass(frozen=True)
@@ -77,13 +76,43 @@ class PriorFitConfig:
 
 
 @dataclass(frozen=True)
+class SearchConfig:
+    """Numbers of the prior-free start (:mod:`pipeline.registration.posture_search`)."""
+
+    headings: int = 8  # rolls tried about each cranial axis (a full circle)
+    refine: int = 4  # distinct hypotheses refined by a short fit (see posture_search._diverse)
+    rigid_iterations: int = 12  # trimmed rigid ICP per hypothesis, before it is scored
+    cluster_link: float = 0.04  # m, points closer than this belong to one object
+    min_cluster_points: int = 400
+    max_points: int = 20_000  # points used by the search (random subset)
+    free_space_weight: float = 0.25  # m per unit share of free-space violations, in the ranking cost
+    support_min_fraction: float = 0.03  # of the points, for a horizontal plane to count as support
+    seed: int = 0
+    # The short fit of each refined hypothesis: the visible model onto the scan, a subset of the
+    # scan onto the model, a lying start kept on its support plane.
+    refine_iterations: tuple[int, int] = (10, 20)  # global, everything
+    refine_learning_rates: tuple[float, float] = (0.02, 0.01)
+    refine_huber: float = 0.02  # m
+    refine_normal_neighbours: int = 12  # k for the patient's normals (PCA)
+    refine_max_points: int = 3000  # scan points pulled onto the model (random subset)
+    refine_scan_distance: float = 0.12  # m; longer vertex → scan correspondences are dropped
+    refine_w_scan: float = 1.0  # the visible model onto the scan
+    refine_w_points: float = 0.5  # the scan subset onto the model
+    refine_w_pose_prior: float = 0.01
+    refine_w_shape: float = 0.02
+    refine_w_support: float = 10.0
+    refine_support_sink: float = 0.025  # m; the body's lowest allowed surface lies this far below the plane
+    refine_support_gap: float = 0.03  # m; its lowest point may float at most this far above that surface
+
+
+@dataclass(frozen=True)
 class RegistrationConfig:
     """What a registration does.
 
     Attributes:
         mode: ``full``, ``icp_only`` or ``rgb_only`` (the paper's Table 2 configurations).
         priors: ``auto`` (the capture's priors if it has any, else ``pointcloud``), ``capture``,
-            ``pointcloud``, or another provider registered in :mod:`pipeline.registration.priors`.
+            ``pointcloud``, or another provider registered in :mod:`pipeline.registration.providers`.
         body_model: ``anny`` or ``smplx``.
         smplx_dir: Folder of the SMPL-X model files (``smplx`` only); None reads ``$PIPG_SMPLX_DIR``.
         guidance_preset: Which scan planes are offered per posture (see pipeline.guidance).

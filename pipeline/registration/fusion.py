@@ -1,4 +1,4 @@
-"""Stage 2: multi-view fusion of the priors.
+"""Stage 3, fusion: multi-view fusion of the (depth-corrected) priors' joints.
 
 Each prior is already in W (through its view's ``T_world_camera``). The joint
 estimates of the views are fused in capture order by a Kalman filter — the
@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.registration.priors import RegistrationError, ViewPrior
+from pipeline.registration.errors import RegistrationError
+from pipeline.registration.priors import ViewPrior
 
 
 @dataclass(frozen=True, eq=False)

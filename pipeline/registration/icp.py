@@ -1,4 +1,4 @@
-"""Stage 3: depth-constrained ICP of each prior mesh along its camera's optical axis.
+"""Stage 2, depth ICP: depth-constrained ICP of each prior mesh along its camera's optical axis.
 
 Monocular mesh recovery gets the direction to the patient right but the depth
 wrong, so each prior may only slide along its optical axis d̂ by a scalar δ

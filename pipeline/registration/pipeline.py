@@ -21,18 +21,34 @@ from scipy.spatial import cKDTree
 from pipeline.body import JOINT_NAMES, BodyModel, BodyParams, PosedBody, load_body_model
 from pipeline.capture import Capture
 from pipeline.progress import ProgressCallback, StagedProgress
-from pipeline.registration.config import MODES, RegistrationConfig
-from pipeline.registration.fitting import EVERYTHING, GLOBAL, TORSO, FitLog, Stage, SurfaceTerm, fit
+from pipeline.registration.config import RegistrationConfig
+from pipeline.registration.fitting import (
+    EVERYTHING,
+    GLOBAL,
+    TORSO,
+    BedSupport,
+    FitLog,
+    FitSettings,
+    PosePrior,
+    PosePull,
+    ShapePenalty,
+    Stage,
+    SurfaceTerm,
+    TermSpec,
+    fit,
+)
 from pipeline.registration.fusion import fuse_joints
 from pipeline.registration.icp import CloudIndex, ICPResult, register_priors
 from pipeline.registration.prior_fit import PriorFit, fit_priors
 from pipeline.postures import classify_posture
 from pipeline.registration.errors import RegistrationError
-from pipeline.registration.priors import ViewPrior, get_provider
+from pipeline.registration.priors import ViewPrior
+from pipeline.registration.providers import get_provider
 from pipeline.registration.pointcloud_prior import PointCloudPriors
 from pipeline.registration.quality import Quality, assess_quality
 from pipeline.registration.scene_analysis import Plane, Support, analyse_support, support_mask
 from pipeline.registration.segmentation import UNLABELLED, Segmentation, find_orphans, near_priors, segment_points
+from pipeline.spec import MODES
 
 MIN_POINTS = 500  # fewer points near the patient cannot constrain a body
 
@@ -305,6 +321,7 @@ def _fit_cloud(
         Stage("all", fc.iterations[2], fc.learning_rates[2], EVERYTHING),
     ]
     rounds = [stages[:2], stages[2:]] if fc.resegment else [stages]
+    settings = FitSettings(huber_k=fc.huber, torso_weight=fc.torso_weight, correspondence_every=fc.correspondence_every)
     total = sum(s.iterations for s in stages)
     params, log, done = fused.params, FitLog(), 0
     reference = fused.body  # the orphans' targets: the fused prior
@@ -316,26 +333,16 @@ def _fit_cloud(
         keep_all = np.flatnonzero(labels >= 0)
         orphans = find_orphans(reference.vertices, reference.part_labels, pts[keep_all], labels[keep_all], config.segmentation.claim_radius)
         keep = keep_all if len(keep_all) <= fc.max_points else rng.choice(keep_all, fc.max_points, replace=False)
-        terms = [SurfaceTerm("bparts", pts[keep], labels[keep], fc.w_bparts)]
+        terms: list[TermSpec] = [SurfaceTerm("bparts", pts[keep], labels[keep], fc.w_bparts)]
         if len(orphans):
             take = orphans if len(orphans) <= fc.max_orphans else rng.choice(orphans, fc.max_orphans, replace=False)
             terms.append(SurfaceTerm("orphans", reference.vertices[take], reference.part_labels[take], fc.w_orphans))
+        terms += [PosePull(fused.params.pose, fc.w_pose), PosePrior(fc.w_pose_prior), ShapePenalty(fc.w_shape)]
+        if bed is not None:
+            terms.append(BedSupport(bed.normal, bed.offset - fc.support_depth[0], sum(fc.support_depth), fc.w_support))
         n = sum(s.iterations for s in schedule)
         params, round_log = fit(
-            body,
-            params,
-            terms,
-            schedule,
-            huber_k=fc.huber,
-            theta0=fused.params.pose,
-            w_pose=fc.w_pose,
-            w_pose_prior=fc.w_pose_prior,
-            w_shape=fc.w_shape,
-            torso_weight=fc.torso_weight,
-            correspondence_every=fc.correspondence_every,
-            support=None if bed is None else (bed.normal, bed.offset - fc.support_depth[0], sum(fc.support_depth)),
-            w_support=fc.w_support,
-            progress=lambda f, done=done, n=n: progress((done + f * n) / total),
+            body, params, terms, schedule, settings, lambda f, done=done, n=n: progress((done + f * n) / total)
         )
         done += n
         log.stages.update(round_log.stages)

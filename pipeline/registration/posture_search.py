@@ -34,27 +34,24 @@ from scipy.spatial.transform import Rotation
 from pipeline.body import JOINT_NAMES, BodyModel, BodyParams
 from pipeline.body.ik import limb_pose
 from pipeline.postures import FAMILIES, LYING_POSTURES, POSTURES, classify_posture, support_frame
+from pipeline.registration.config import SearchConfig
 from pipeline.registration.errors import RegistrationError
-from pipeline.registration.fitting import EVERYTHING, GLOBAL, ScanTerm, Stage, SurfaceTerm, fit
+from pipeline.registration.fitting import (
+    EVERYTHING,
+    GLOBAL,
+    BedSupport,
+    FitSettings,
+    PosePrior,
+    ScanTerm,
+    ShapePenalty,
+    Stage,
+    SurfaceTerm,
+    TermSpec,
+    fit,
+)
 from pipeline.registration.icp import estimate_normals
 from pipeline.registration.scene_analysis import Plane, Support, analyse_support
 from pipeline.registration.visibility import VisibilityTerms, solid_mask, visibility_terms
-
-
-@dataclass(frozen=True)
-class SearchConfig:
-    """Numbers of the prior-free start."""
-
-    headings: int = 8  # rolls tried about each cranial axis (a full circle)
-    refine: int = 4  # distinct hypotheses refined by a short fit (see _diverse)
-    refine_iterations: tuple[int, int] = (10, 20)  # global, everything
-    rigid_iterations: int = 12  # trimmed rigid ICP per hypothesis, before it is scored
-    cluster_link: float = 0.04  # m, points closer than this belong to one object
-    min_cluster_points: int = 400
-    max_points: int = 20_000  # points used by the search (random subset)
-    free_space_weight: float = 0.25  # m per unit share of free-space violations, in the ranking cost
-    support_min_fraction: float = 0.03  # of the points, for a horizontal plane to count as support
-    seed: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -312,20 +309,22 @@ def _refine(body: BodyModel, params: BodyParams, patient: np.ndarray, normals: n
 
     A lying start is kept on its support plane (neither sunk into it nor floating above it).
     """
-    take = patient if len(patient) <= 3000 else patient[rng.choice(len(patient), 3000, replace=False)]
-    terms = [
-        ScanTerm("scan", patient, normals, toward_sensor, 0.12, 1.0),
-        SurfaceTerm("points", take, None, 0.5),
+    n = config.refine_max_points
+    take = patient if len(patient) <= n else patient[rng.choice(len(patient), n, replace=False)]
+    terms: list[TermSpec] = [
+        ScanTerm("scan", patient, normals, toward_sensor, config.refine_scan_distance, config.refine_w_scan),
+        SurfaceTerm("points", take, None, config.refine_w_points),
+        PosePrior(config.refine_w_pose_prior),
+        ShapePenalty(config.refine_w_shape),
     ]
-    g, a = config.refine_iterations
-    sup = None
     lying = classify_posture(dict(zip(JOINT_NAMES, body.posed(params).joints)), support.up) in LYING_POSTURES
     if support.plane is not None and lying:
-        sup = (support.plane.normal, support.plane.offset - 0.025, 0.03)
-    fitted, _ = fit(
-        body, params, terms, [Stage("global", g, 0.02, GLOBAL), Stage("all", a, 0.01, EVERYTHING)],
-        huber_k=0.02, w_pose_prior=0.01, w_shape=0.02, support=sup, w_support=10.0 if sup else 0.0,
-    )  # fmt: skip
+        plane = support.plane
+        sink, gap = config.refine_support_sink, config.refine_support_gap
+        terms.append(BedSupport(plane.normal, plane.offset - sink, gap, config.refine_w_support))
+    (g, a), (lr_g, lr_a) = config.refine_iterations, config.refine_learning_rates
+    stages = [Stage("global", g, lr_g, GLOBAL), Stage("all", a, lr_a, EVERYTHING)]
+    fitted, _ = fit(body, params, terms, stages, FitSettings(huber_k=config.refine_huber))
     return fitted
 
 
@@ -404,7 +403,8 @@ def search_posture(
         params = _sized(body, h, patient, statures)
         v = body.posed(params).vertices
         R, t = _rigid_align(v[keep], _normals(body, v)[keep], patient, ptree, origins[candidates[ci]].mean(axis=0), config.rigid_iterations)
-        params = _refine(body, _moved(params, R, t), patient, estimate_normals(patient, ptree, 12), toward_sensor, support, rng, config)
+        normals = estimate_normals(patient, ptree, config.refine_normal_neighbours)
+        params = _refine(body, _moved(params, R, t), patient, normals, toward_sensor, support, rng, config)
         v = body.posed(params).vertices
         terms = visibility_terms(v, _normals(body, v), patient, scene_pts, scene_org, ptree)
         refined.append((Hypothesis(h.posture, h.heading, params, terms, refined=True), ci))

@@ -1,4 +1,4 @@
-"""Stage 5a: one body model fitted to all the (registered) prior meshes at once.
+"""Stage 4, prior fit: one body model fitted to all the (registered) prior meshes at once.
 
 This is where the views agree on one shape: a single parameter set explains
 every prior, so its pose θ0 and shape β0 are the fused prior that the
@@ -23,9 +23,21 @@ from pipeline.body import BodyModel, BodyParams, PosedBody
 from pipeline.body.ik import LIMB_SEGMENTS, limb_pose
 from pipeline.body.parts import JOINT_INDEX
 from pipeline.registration.config import PriorFitConfig
-from pipeline.registration.fitting import EVERYTHING, GLOBAL, FitLog, Stage, SurfaceTerm, fit
+from pipeline.registration.fitting import (
+    EVERYTHING,
+    GLOBAL,
+    FitLog,
+    FitSettings,
+    JointTargets,
+    PosePrior,
+    ShapePenalty,
+    Stage,
+    SurfaceTerm,
+    fit,
+)
 from pipeline.registration.fusion import FusedJoints
-from pipeline.registration.priors import RegistrationError, ViewPrior
+from pipeline.registration.errors import RegistrationError
+from pipeline.registration.priors import ViewPrior
 from pipeline.registration.segmentation import stack_priors
 
 
@@ -102,18 +114,13 @@ def fit_priors(
     term = SurfaceTerm("prior", np.concatenate(pts), np.concatenate(labs), 1.0)
     init = initial_params(body, priors, joints)
     stages = [Stage("global", config.iterations[0], config.learning_rates[0], GLOBAL), Stage("all", config.iterations[1], config.learning_rates[1], EVERYTHING)]
-    params, log = fit(
-        body,
-        init,
-        [term],
-        stages,
-        huber_k=config.huber,
-        w_pose_prior=config.w_pose_prior,
-        w_shape=config.w_shape,
-        joint_targets=joints.positions,
-        w_joints=config.w_joints,
-        progress=progress,
-    )
+    terms = [
+        term,
+        PosePrior(config.w_pose_prior),
+        ShapePenalty(config.w_shape),
+        JointTargets(joints.positions, config.w_joints),
+    ]
+    params, log = fit(body, init, terms, stages, FitSettings(huber_k=config.huber), progress)
     return PriorFit(params=params, body=body.posed(params), log=log)
 
 

@@ -1,7 +1,10 @@
-"""Stage 1: human-mesh priors for each view.
+"""Stage 1, priors: human-mesh priors for each view.
 
 A :class:`PriorProvider` turns a capture into per-view body meshes with part
-labels and joint estimates, each in its camera frame C. Providers:
+labels and joint estimates, each in its camera frame C. This module is the
+interface the stages read; the providers are registered by name in
+:mod:`pipeline.registration.providers` (which imports them, so that this module
+imports none of the stages built on it). Providers:
 
 * ``capture`` — the priors shipped in the capture (an external SAM 3D Body
   service, or the simulator);
@@ -9,18 +12,18 @@ labels and joint estimates, each in its camera frame C. Providers:
   shows the patient lying (see :mod:`pipeline.registration.pointcloud_prior`);
 * ``sam3d_body`` — the place for running SAM 3D Body on the views; it needs
   the model's weights and a GPU service, so it is registered by the deployment
-  that has them (``register_provider``), not shipped here.
+  that has them (:func:`~pipeline.registration.providers.register_provider`),
+  not shipped here.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
 
-from pipeline.body import JOINT_NAMES, PART_INDEX, BodyModel, BodyParams
+from pipeline.body import JOINT_NAMES, PART_INDEX, BodyParams
 from pipeline.capture import Capture
 from pipeline.geometry import transform_points
 from pipeline.registration.errors import RegistrationError
@@ -107,38 +110,3 @@ class CapturePriors:
                 )
             )
         return out
-
-
-def _pointcloud_provider(body: BodyModel) -> PriorProvider:
-    from pipeline.registration.pointcloud_prior import PointCloudPriors
-
-    return PointCloudPriors(body)
-
-
-#: Provider factories by name; each takes the body model being fitted.
-_PROVIDERS: dict[str, Callable[[BodyModel], PriorProvider]] = {
-    "capture": lambda _: CapturePriors(),
-    "pointcloud": _pointcloud_provider,
-}
-
-
-def register_provider(name: str, factory: Callable[[BodyModel], PriorProvider]) -> None:
-    """Make a prior provider available under ``name`` (e.g. ``"sam3d_body"`` where its service runs).
-
-    ``factory(body)`` returns the provider; ``body`` is the model the registration fits.
-    """
-    _PROVIDERS[name] = factory
-
-
-def get_provider(name: str, capture: Capture, body: BodyModel) -> PriorProvider:
-    """The provider called ``name``; ``auto`` picks ``capture`` when the capture has priors, else ``pointcloud``."""
-    if name == "auto":
-        name = "capture" if capture.priors else "pointcloud"
-    if name == "sam3d_body" and name not in _PROVIDERS:
-        raise RegistrationError(
-            "the sam3d_body prior provider is not installed here: it needs SAM 3D Body's weights and a GPU service; "
-            "send its predictions in the capture's priors/ (provider 'capture') or use 'pointcloud'"
-        )
-    if name not in _PROVIDERS:
-        raise RegistrationError(f"unknown prior provider {name!r}; available: auto, {', '.join(sorted(_PROVIDERS))}")
-    return _PROVIDERS[name](body)

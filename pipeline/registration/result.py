@@ -10,10 +10,7 @@ atomically and read back by the backend and the console.
 from __future__ import annotations
 
 import json
-import math
 import os
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,13 +20,16 @@ import numpy as np
 import trimesh
 
 from pipeline.anatomy import ThoracicSkeleton
+from pipeline.atomic import replace_atomically, staging_directory
 from pipeline.body import JOINT_NAMES, PART_NAMES, BodyParams, PosedBody
 from pipeline.errors import PipgError
 from pipeline.guidance import ProbeTarget, targets_from_json, targets_to_json
+from pipeline.jsonsafe import json_safe
+from pipeline.spec import RESULT_FILES
 
 FORMAT_NAME = "pipg-registration"
 FORMAT_VERSION = 1
-FILES = ("result.json", "mesh.ply", "labels.npz", "skeleton.json", "targets.json")
+FILES = RESULT_FILES  # the light spec's names (the service serves only these)
 
 
 class ResultError(PipgError):
@@ -115,10 +115,8 @@ class RegistrationResult:
         if dest.exists() and any(dest.iterdir()) and not overwrite:
             raise ResultError(f"{dest} already exists and is not empty (pass overwrite to replace it)")
         dest.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
-        os.chmod(tmp, 0o755)  # mkdtemp makes it private; the result is an ordinary directory
-        try:
-            (tmp / "result.json").write_text(json.dumps(_finite_or_null(self.summary()), indent=1, allow_nan=False))
+        with staging_directory(dest) as tmp:
+            (tmp / "result.json").write_text(json.dumps(json_safe(self.summary()), indent=1, allow_nan=False))
             self.body.trimesh().export(tmp / "mesh.ply")
             np.savez_compressed(
                 tmp / "labels.npz",
@@ -129,15 +127,7 @@ class RegistrationResult:
             )
             (tmp / "skeleton.json").write_text(json.dumps(self.skeleton.to_json()))
             (tmp / "targets.json").write_text(json.dumps(targets_to_json(self.targets), indent=1))
-            if dest.exists():
-                old = dest.with_name(f".{dest.name}.old-{os.getpid()}")
-                os.replace(dest, old)
-                os.replace(tmp, dest)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(tmp, dest)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+            replace_atomically(tmp, dest)
         return dest
 
     @staticmethod
@@ -190,17 +180,6 @@ class RegistrationResult:
             simulation=bool(summary.get("simulation", False)),
             quality=summary.get("quality"),
         )
-
-
-def _finite_or_null(value: Any) -> Any:
-    """``value`` with every NaN or infinity replaced by None: JSON has no such numbers."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _finite_or_null(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite_or_null(v) for v in value]
-    return value
 
 
 def load_result(path: str | os.PathLike[str]) -> RegistrationResult:

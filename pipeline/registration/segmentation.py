@@ -1,4 +1,4 @@
-"""Stage 4: body-part segmentation of the point cloud by label transfer from the registered priors.
+"""Stage 5, segmentation: body-part segmentation of the point cloud by label transfer from the registered priors.
 
 Each point takes the inverse-distance-weighted majority vote of the part labels
 of its k nearest registered prior vertices (paper, after Lascheit et al.),

@@ -25,6 +25,8 @@ import trimesh
 from scipy.ndimage import minimum_filter
 from scipy.spatial import cKDTree
 
+from pipeline.registration.icp import estimate_normals
+
 PIXEL = 0.025  # m, depth-buffer pixel size at the body's distance
 VISIBLE_SLACK = 0.03  # m, a vertex this close behind the buffer's front surface is still visible
 FREE_SPACE_MARGIN = 0.04  # m, a point this far behind the model surface is a violation (noise, soft tissue)
@@ -169,8 +171,6 @@ def solid_mask(points: np.ndarray, origins: np.ndarray | None, normals: np.ndarr
     plane contains the ray, so points with few neighbours within 3 cm, or whose PCA normal is
     nearly perpendicular to their ray (grazing), are not solid.
     """
-    from pipeline.registration.icp import estimate_normals  # noqa: PLC0415 - icp imports this module's users
-
     tree = tree or cKDTree(points)
     solid = np.asarray(tree.query_ball_point(points, 0.03, return_length=True)) >= 6
     if origins is not None:

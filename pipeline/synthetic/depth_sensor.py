@@ -15,7 +15,7 @@ earliest frame that saw that voxel): the capture's ``sensor_origins`` and ``sens
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -50,8 +50,6 @@ class DepthSensorConfig:
 def tripod_sensor(config: DepthSensorConfig) -> DepthSensorConfig:
     """The sensor on a tripod 2–3 m away (a Kinect-like camera): the same image size, a longer
     range, less range noise than a headset's short-throw ToF, and no tracking drift."""
-    from dataclasses import replace
-
     return replace(
         config,
         min_range=0.5,

@@ -22,6 +22,7 @@ from pipeline.anatomy import ThoracicSkeleton, fit_thoracic_skeleton
 from pipeline.body import JOINT_NAMES
 from pipeline.guidance import ProbeTarget, place_probes, targets_to_json
 from pipeline.capture import CameraView, Capture, PointCloud, save_capture
+from pipeline.errors import PipgError
 from pipeline.postures import SUPPORTS, support_frame
 from pipeline.progress import ProgressCallback, StagedProgress
 from pipeline.synthetic.depth_sensor import (
@@ -94,8 +95,6 @@ PRESETS: dict[str, SynthConfig] = {
 
 def preset(name: str, **overrides: object) -> SynthConfig:
     """A preset with some fields replaced (e.g. ``posture``, ``seed``)."""
-    from pipeline.errors import PipgError
-
     if name not in PRESETS:
         raise PipgError(f"unknown simulator preset {name!r}; choose one of {', '.join(PRESETS)}")
     return replace(PRESETS[name], **overrides)  # type: ignore[arg-type]

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from pipeline.errors import PipgError
 from pipeline.geometry import look_at, make_transform, normalize
 
 
@@ -80,8 +81,6 @@ class TrajectoryConfig:
     tripod_calibration: tuple[float, float] = (0.003, 0.2)
 
     def __post_init__(self) -> None:
-        from pipeline.errors import PipgError
-
         if self.mode not in VIEW_MODES:
             raise PipgError(f"unknown view mode {self.mode!r}; choose one of {', '.join(VIEW_MODES)}")
         if self.side not in VIEW_SIDES:

@@ -33,8 +33,9 @@ from scipy.ndimage import maximum_filter, minimum_filter, uniform_filter
 from pipeline.body import PART_INDEX, BodyModel, BodyParams, PosedBody
 from pipeline.errors import PipgError
 from pipeline.postures import SUPPORTS, support_frame
-from pipeline.synthetic.postures import TRUNK_ELEVATION_RANGE_DEG
-from pipeline.synthetic.subjects import Subject
+from pipeline.synthetic.headset import view_direction
+from pipeline.synthetic.postures import TRUNK_ELEVATION_RANGE_DEG, posture_params
+from pipeline.synthetic.subjects import Subject, sample_subject, synthetic_body
 
 # Material ids of the scene's faces.
 SKIN, SHORTS, HAIR, SHEET, PILLOW, FRAME, FLOOR, BLANKET, WOOD, METAL, SCREEN, UPHOLSTERY, SCRUBS, OTHER_SKIN = range(14)
@@ -582,9 +583,6 @@ def _chair(room: _Room, cfg: ChairConfig, q: np.ndarray, labels: np.ndarray, fac
 def _bystander(rng: np.random.Generator, R_world_support: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """A second adult standing (another body-model instance): vertices (feet on the floor, centred
     on their pelvis in x and y), faces, material per face and a description."""
-    from pipeline.synthetic.postures import posture_params
-    from pipeline.synthetic.subjects import sample_subject, synthetic_body
-
     subject = sample_subject(int(rng.integers(2**31)))
     body = synthetic_body()
     params = body.default_params()
@@ -880,8 +878,6 @@ def build_scene(
             (x0, y0), (x1, y1) = support_info["bed"]["footprint_xy"]
             obstacles.append(np.array([[x0, y0, 0.0], [x1, y1, bed.mattress_top + 0.25]]))
         if toward_camera is None:
-            from pipeline.synthetic.headset import view_direction
-
             toward_camera = view_direction(world_params.R_world_body()[0].double().numpy(), support == "bed")
         placer = _Placer(skin, obstacles)
         items = _clutter(room, scene.clutter, placer, gt.vertices[gt.torso_mask].mean(axis=0),

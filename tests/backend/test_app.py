@@ -16,7 +16,7 @@ def test_openapi_is_complete(server):
     spec = httpx.get(f"{server.url}/openapi.json").json()
     paths = spec["paths"]
     expected = {
-        ("get", "/api/health"), ("post", "/api/sessions"), ("get", "/api/sessions/{session_id}"),
+        ("get", "/api/health"), ("get", "/api/spec"), ("post", "/api/sessions"), ("get", "/api/sessions/{session_id}"),
         ("delete", "/api/sessions/{session_id}"), ("post", "/api/sessions/{session_id}/captures"),
         ("post", "/api/sessions/{session_id}/registrations"), ("get", "/api/jobs/{job_id}"),
         ("get", "/api/jobs/{job_id}/events"), ("post", "/api/jobs/{job_id}/cancel"),
@@ -38,7 +38,7 @@ def test_openapi_is_complete(server):
             if ok != "204" and path not in ("/api/jobs/{job_id}/events", FILES_PATH, CAPTURE_PATH, SCENE_CLIENT_PATH):
                 schema = op["responses"][ok]["content"]["application/json"]["schema"]
                 assert "$ref" in schema, f"{method} {path} has no response model"
-            if path not in ("/api/health", SCENE_CLIENT_PATH):
+            if path not in ("/api/health", "/api/spec", SCENE_CLIENT_PATH):
                 assert {"401", "403"} <= set(op["responses"]), f"{method} {path} documents no auth errors"
     upload = paths["/api/sessions/{session_id}/captures"]["post"]
     assert {"application/zip", "multipart/form-data"} <= set(upload["requestBody"]["content"])

@@ -22,13 +22,13 @@ import pytest_asyncio
 from scipy.spatial.transform import Rotation
 
 from backend.headset_sim import FirstPersonPath, SimVideoTrack, UltrasoundSimulator
-from backend.registrations import RESULT_FILES
 from backend.settings import Settings
 from backend.webrtc.client import ExpertClient, HeadsetClient
 from backend.webrtc.messages import CaptureReady, JobProgress, RegistrationReady, TargetApproved, TargetWithdrawn
 from pipeline.geometry import make_transform
 from pipeline.guidance import planes_for
 from pipeline.registration import load_result
+from pipeline.spec import RESULT_FILES
 from pipeline.synthetic.generate import preset, synthesize
 from tests.backend.support import LiveServer, bearer, finished_job, headset_tracks, simulated_zip, wait_until
 

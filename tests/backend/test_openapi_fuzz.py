@@ -28,8 +28,8 @@ import schemathesis
 from schemathesis.config import SchemathesisConfig
 
 from backend.app import create_app
-from backend.registrations import RESULT_FILES
 from backend.settings import Settings
+from pipeline.spec import RESULT_FILES
 from tests.backend.support import (
     LiveServer,
     StoredResult,

@@ -119,17 +119,15 @@ def test_registration_options_reach_the_pipeline_config(settings, tmp_path, rng)
 
 
 def test_option_values_match_the_pipeline():
-    """The HTTP schema spells out the pipeline's choices (to avoid importing torch); they must agree."""
+    """The HTTP schema reads the pipeline's choices from the light spec (to avoid importing torch); they must agree."""
     from backend import registrations
     from pipeline.guidance import AVAILABILITY_PRESETS
     from pipeline.registration import MODES
-    from pipeline.registration.priors import _PROVIDERS
-    from pipeline.registration.result import FILES
+    from pipeline.registration.providers import provider_names
 
     assert registrations.MODES == MODES
     assert set(registrations.PRESETS) == set(AVAILABILITY_PRESETS)
-    assert set(registrations.PRIORS) == {"auto", *_PROVIDERS}
-    assert registrations.RESULT_FILES == FILES
+    assert set(registrations.PRIORS) == {"auto", *provider_names()}
 
 
 @pytest.mark.parametrize(

@@ -1,4 +1,5 @@
 import json
+import re
 import sqlite3
 import threading
 
@@ -13,7 +14,8 @@ from backend.storage import (
     Storage,
     StorageError,
 )
-from pipeline.geometry import make_transform
+from pipeline.geometry import NotRigidError, make_transform
+from pipeline.spec import JOB_STATES, TARGET_STATES
 
 POSE = make_transform(np.eye(3), [0.1, 0.2, 0.9])
 
@@ -42,10 +44,25 @@ def _registration(s: Storage, sid: str, planes=("plax", "a4c")):
     return s.store_registration(sid, cap.id, None, staged, {"posture": "supine"}, targets)
 
 
+def _on_disk(data_dir, sql: str):
+    """The first value ``sql`` reads from the database file over a connection of its own, not the store's."""
+    db = sqlite3.connect(data_dir / "pipg.sqlite3")
+    try:
+        return db.execute(sql).fetchone()[0]
+    finally:
+        db.close()
+
+
 def test_database_is_wal_with_foreign_keys(tmp_path):
+    """WAL belongs to the file, so any connection sees it; foreign keys belong to the store's connection, so
+    they are checked by what they do: a deleted session takes every row that references it along."""
     s = Storage(tmp_path)
-    assert s._query("PRAGMA journal_mode")[0][0] == "wal"
-    assert s._query("PRAGMA foreign_keys")[0][0] == 1
+    assert _on_disk(tmp_path, "PRAGMA journal_mode") == "wal"
+    sid = _session(s).id
+    reg = _registration(s, sid)
+    approval = s.approve_target(reg.id, "plax", "expert").approval
+    assert s.delete_session(sid, "expert") is True
+    assert s.get_capture(reg.capture_id) is None and s.list_targets(reg.id) == [] and s.get_approval(approval.id) is None
     with pytest.raises(sqlite3.IntegrityError):
         s.create_job("no-such-session", "x")
     s.close()
@@ -148,6 +165,23 @@ def test_registration_and_targets(tmp_path):
     assert np.allclose(targets[0].T_world_probe, POSE)
     assert targets[0].details == {"landmark": "x", "on_surface": True}
     assert s.list_registrations(sid)[0].summary == {"posture": "supine"}
+
+
+def test_a_pose_that_is_not_rigid_is_refused_and_nothing_is_stored(tmp_path):
+    """The store is the last line: a mirrored target or a scaled approval never reaches the database."""
+    s = Storage(tmp_path)
+    sid = _session(s).id
+    reg = _registration(s, sid)
+    cap = _capture(s, sid)
+    staged = s.staging_path()
+    staged.mkdir()
+    mirrored = POSE @ np.diag([-1.0, 1, 1, 1])
+    with pytest.raises(NotRigidError, match="T_world_probe: not a rigid transform"):
+        s.store_registration(sid, cap.id, None, staged, {}, [{"plane": "plax", "T_world_probe": mirrored.tolist()}])
+    assert [r.id for r in s.list_registrations(sid)] == [reg.id] and staged.is_dir()  # not published
+    with pytest.raises(ValueError, match="not a rigid transform"):  # NotRigidError is a ValueError
+        s.approve_target(reg.id, "plax", "expert", T_world_probe=POSE @ np.diag([1.01, 1.01, 1.01, 1]))
+    assert s.list_approvals(sid) == [] and s.list_targets(reg.id)[0].state == "proposed"
 
 
 def test_approvals_are_idempotent_superseded_withdrawn_and_audited(tmp_path):
@@ -307,7 +341,7 @@ def test_schema_1_is_migrated(tmp_path):
         db.execute("UPDATE meta SET value='1' WHERE key='schema_version'")
     s.close()
     s2 = Storage.open(tmp_path)
-    assert s2._query("SELECT value FROM meta WHERE key='schema_version'")[0][0] == str(SCHEMA_VERSION)
+    assert _on_disk(tmp_path, "SELECT value FROM meta WHERE key='schema_version'") == str(SCHEMA_VERSION)
     assert s2.get_approval(a.id).active and s2.get_approval(a.id).withdrawal_acked_at is None
     assert s2.mark_withdrawal_acked(a.id) is True
 
@@ -323,7 +357,7 @@ def test_schema_2_is_migrated_and_its_approvals_are_no_overrides(tmp_path):
         db.execute("UPDATE meta SET value='2' WHERE key='schema_version'")
     s.close()
     s2 = Storage.open(tmp_path)
-    assert s2._query("SELECT value FROM meta WHERE key='schema_version'")[0][0] == str(SCHEMA_VERSION)
+    assert _on_disk(tmp_path, "SELECT value FROM meta WHERE key='schema_version'") == str(SCHEMA_VERSION)
     assert s2.get_approval(a.id).active and not s2.get_approval(a.id).override
     out = s2.approve_target(reg.id, "a4c", "expert", override_reason="checked by palpation", quality_reasons=["r1"])
     assert out.approval.override and out.approval.override_reason == "checked by palpation"
@@ -462,7 +496,7 @@ def test_a_schema_3_database_is_migrated_keeping_its_sessions_and_audit(tmp_path
     headset, expert = new_token(), new_token()
     old = _schema_3_database(tmp_path, headset, expert)
     s = Storage.open(tmp_path)
-    assert s._query("SELECT value FROM meta WHERE key='schema_version'")[0][0] == "4" == str(SCHEMA_VERSION)
+    assert _on_disk(tmp_path, "SELECT value FROM meta WHERE key='schema_version'") == "4" == str(SCHEMA_VERSION)
     assert s.get_session("s1").label == "bed 3" and s.get_session("s1").created_at == 100.0
     assert s.find_token(token_digest(headset)) == ("s1", "headset") and s.find_token(token_digest(expert)) == ("s1", "expert")
     assert [c.id for c in s.list_captures("s1")] == ["c1"] and s.abspath(s.get_capture("c1").path).read_bytes() == b"zip"
@@ -487,3 +521,31 @@ def test_a_schema_3_database_is_migrated_keeping_its_sessions_and_audit(tmp_path
     assert [(e.time, e.actor, e.action) for e in audit[:5]] == [(t, actor, action) for t, actor, action, *_ in old["entries"]]
     assert [(e.action, e.actor_name) for e in audit[5:]] == [("token_issued", "expert"), ("approve", "Dr. Ada"),
                                                              ("session_deleted", "Dr. Ada")]  # fmt: skip
+
+
+def _check_list(db: sqlite3.Connection, table: str, column: str) -> tuple[str, ...]:
+    """The values of ``table``'s ``CHECK (column IN (...))``, as SQLite keeps the table's definition."""
+    sql = db.execute("SELECT sql FROM sqlite_master WHERE type='table' AND name=?", (table,)).fetchone()[0]
+    m = re.search(rf"\b{column} TEXT NOT NULL CHECK \({column} IN \(([^)]*)\)\)", sql)
+    assert m is not None, f"{table}.{column} has no CHECK list: {sql}"
+    return tuple(v.strip().strip("'") for v in m.group(1).split(","))
+
+
+@pytest.mark.parametrize("made_by", ["this version", "schema 3, migrated"])
+def test_the_databases_state_constraints_are_the_specs(tmp_path, made_by):
+    """The CHECKs are built from pipeline.spec's states; a database made before that holds the same ones."""
+    if made_by != "this version":
+        _schema_3_database(tmp_path, new_token(), new_token())
+    Storage.open(tmp_path).close()
+    db = sqlite3.connect(tmp_path / "pipg.sqlite3")
+    try:
+        assert _check_list(db, "jobs", "state") == JOB_STATES
+        assert _check_list(db, "targets", "state") == TARGET_STATES
+        db.execute("INSERT INTO sessions VALUES ('s', 0, NULL, 'h', 'e')")
+        insert = "INSERT INTO jobs (id, session_id, kind, state, created_at, updated_at) VALUES (?, 's', 'k', ?, 0, 0)"
+        for state in JOB_STATES:
+            db.execute(insert, (f"job-{state}", state))
+        with pytest.raises(sqlite3.IntegrityError, match="CHECK"):
+            db.execute(insert, ("job-outside", "not_a_state"))
+    finally:
+        db.close()

@@ -353,6 +353,40 @@ async def test_ack_timeout_and_closed_channel(server, session):
     assert type(e.value).__name__ == "ChannelClosed"
 
 
+async def test_drain_waits_for_what_was_sent_before_it_not_for_the_stream_after(server, session):
+    """A client drains before it hangs up: the ack it just sent and the pose before it have reached the
+    server when drain() returns, and the camera poses it goes on streaming (as the headset does) do not hold
+    drain() up until its timeout."""
+    headset = _headset(server, session)
+    await headset.connect()
+    link = server.ctx.hub.headset(session["id"])
+    streaming = True
+
+    async def stream_poses():
+        t_cam, t = look_at(np.array([1.0, 0.5, 1.6]), np.zeros(3)), 0.0
+        while streaming:
+            for _ in range(20):
+                t += 1.0
+                headset.channel.send(CameraPose(t, t_cam))
+            await asyncio.sleep(0.001)
+
+    poses = asyncio.create_task(stream_poses())
+    try:
+        _, job_ack = await server.acall(lambda: link.channel.send_tracked(JobProgress("j1", "fit", 0.5)))
+        await headset.next_message("job_progress")  # the headset acks it as it arrives
+        headset.channel.send(ProbePose(777.0, make_transform(np.eye(3), [0.1, 0.0, 0.9])))
+        t0 = time.monotonic()
+        assert await headset.channel.drain(timeout=3.0), "drain() timed out"
+        assert time.monotonic() - t0 < 1.5
+        assert job_ack.done(), "the server has the headset's ack"
+        assert (await _ainfo(server, session))["headset"]["probe_pose"]["t"] == 777.0
+    finally:
+        streaming = False
+        await poses
+        await headset.close()
+    assert not await headset.channel.drain(timeout=0.5), "a closed channel cannot be drained"
+
+
 async def test_a_peer_that_never_connects_is_closed(settings):
     """An offer whose sender vanishes before connecting: the server frees the link after the timeout."""
     from aiortc import RTCPeerConnection

@@ -21,11 +21,13 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import httpx
 import pytest
@@ -91,7 +93,9 @@ def test_the_page_warns_of_a_low_confidence_registration_and_approves_only_with_
         pytest.fail(f"PIPG_REQUIRE_BROWSER=1, but the browser test cannot run: {PAGE_MISSING}", pytrace=False)
     from playwright.sync_api import sync_playwright
 
+    from backend.quality import MAX_OVERRIDE_REASON
     from backend.settings import Settings
+    from console.palette import STATE_COLORS
     from console.state import LOW_CONFIDENCE_TITLE
     from tests.backend.support import LOW_CONFIDENCE_QUALITY, LiveServer, StoredResult, bearer, capture_zip, write_result
     from tests.console.browser_flow import CHROMIUM_ARGS
@@ -118,11 +122,23 @@ def test_the_page_warns_of_a_low_confidence_registration_and_approves_only_with_
             page = browser.new_page(viewport={"width": 1600, "height": 900})
             errors: list[str] = []
             page.on("pageerror", lambda e: errors.append(str(e)))
+            calls: list[tuple[str, dict[str, str]]] = []  # (path, headers) of each request of the page's own script
+            page.on("request", lambda r: calls.append((urlsplit(r.url).path, r.headers))
+                    if r.resource_type == "fetch" and r.frame == page.main_frame else None)  # fmt: skip
             # No 3D console here: the page says the scene is unavailable and works without it.
             page.goto(f"{srv.url}/?session={s['id']}&token={s['expert_token']}")
             page.wait_for_selector("#quality-banner:not([hidden])", timeout=30_000)
             banner = page.inner_text("#quality-banner")
             assert LOW_CONFIDENCE_TITLE in banner and all(r in banner for r in LOW_CONFIDENCE_QUALITY["reasons"])
+            assert page.get_attribute("#quality-banner", "role") == "alert" and "token=" not in page.url
+            # Every panel; videos that play without a gesture; each caption a bar below its video, so the
+            # SIMULATION label burnt into the frames' top-left corner stays visible.
+            for panel in ("scene", "video-fpv", "video-ultrasound", "targets", "audit", "registration-bar", "sim-banner", "rerun"):
+                assert page.query_selector(f"#{panel}") is not None, panel
+            assert page.evaluate("[...document.querySelectorAll('video')].map(v => v.autoplay && v.muted && v.playsInline)") == [True] * 2
+            below = "[...document.querySelectorAll('.video-panel')].map(p => p.querySelector('figcaption')" \
+                    ".getBoundingClientRect().top >= p.querySelector('video').getBoundingClientRect().bottom - 0.5)"
+            assert page.evaluate(below) == [True] * 2, "a caption lies over its video"
             approve = "button[data-action=approve][data-plane=plax]"
             assert page.inner_text(approve) == "Approve…"
             # Cancelling the prompt approves nothing.
@@ -131,7 +147,14 @@ def test_the_page_warns_of_a_low_confidence_registration_and_approves_only_with_
             page.click(approve)
             page.wait_for_function("document.querySelector('button[data-action=approve][data-plane=plax]').disabled === false")
             assert prompts and LOW_CONFIDENCE_QUALITY["reasons"][0] in prompts[0] and "Say why" in prompts[0]
+            assert f"at most {MAX_OVERRIDE_REASON} characters" in prompts[0]
             time.sleep(1.0)
+            assert plax()["state"] == "proposed"
+            # A reason longer than the service takes is refused on the page, with the limit.
+            page.once("dialog", lambda d: d.accept("x" * (MAX_OVERRIDE_REASON + 1)))
+            page.click(approve)
+            page.wait_for_selector(".toast.error", timeout=15_000)
+            assert f"at most {MAX_OVERRIDE_REASON}" in page.inner_text(".toast.error")
             assert plax()["state"] == "proposed"
             # A reason approves it as an override, shown in the page's history.
             page.once("dialog", lambda d: d.accept("landmarks checked by palpation"))
@@ -140,6 +163,12 @@ def test_the_page_warns_of_a_low_confidence_registration_and_approves_only_with_
                                    "&& t.approval && t.approval.override)", timeout=15_000)  # fmt: skip
             page.wait_for_selector("#audit li[data-action=approve]", timeout=15_000)
             assert "OVERRIDE" in page.inner_text("#audit li[data-action=approve]")
+            # Each state's dot in the targets table has the 3D scene's colour for that state.
+            page.click("button[data-action=reject][data-plane=a4c]")
+            page.wait_for_selector("#targets tr[data-plane=a4c][data-state=rejected]", timeout=15_000)
+            dots = page.evaluate("Object.fromEntries([...document.querySelectorAll('#targets .state')].map(e => "
+                                 "[e.className.split('state-')[1], getComputedStyle(e, '::before').backgroundColor]))")  # fmt: skip
+            assert dots == {state: "rgb({}, {}, {})".format(*rgb) for state, rgb in STATE_COLORS.items()}
             page.screenshot(path=str(tmp_path / "low-confidence.png"))
             assert errors == [], errors
             browser.close()
@@ -148,6 +177,12 @@ def test_the_page_warns_of_a_low_confidence_registration_and_approves_only_with_
         audit = httpx.get(f"{srv.url}/api/sessions/{s['id']}/audit", headers=expert).json()["entries"]
         entry = next(e for e in audit if e["action"] == "approve")
         assert entry["details"]["client"] == "expert-page" and entry["details"]["override_reason"] == "landmarks checked by palpation"
+        # The page called only documented endpoints, each with the expert's token as a bearer and its own name.
+        documented = re.compile(rf"/api/(spec|sessions/{s['id']}(/targets(/plax/approve|/a4c/reject)?|/audit|/registrations"
+                                r"|/webrtc/expert|/scene/tickets)?)")  # fmt: skip
+        assert calls and [p for p, _ in calls if not documented.fullmatch(p)] == [], calls
+        assert all(h.get("authorization") == f"Bearer {s['expert_token']}" and h.get("x-pipg-client") == "expert-page"
+                   for _, h in calls), calls  # fmt: skip
     finally:
         srv.stop()
 
@@ -243,6 +278,8 @@ def test_the_page_says_when_the_headset_is_lost(tmp_path):
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
             page = browser.new_page()
+            offers: list[str] = []  # the page's WebRTC offers to the service, once it sees the headset
+            page.on("request", lambda r: offers.append(r.post_data) if r.url.endswith("/webrtc/expert") else None)
             page.goto(f"{srv.url}/?session={s['id']}&token={s['expert_token']}")
             status = "document.getElementById('headset-status')"
             page.wait_for_function(f"{status}.textContent.startsWith('headset: connected')", timeout=15_000)
@@ -250,8 +287,69 @@ def test_the_page_says_when_the_headset_is_lost(tmp_path):
             page.wait_for_function(f"{status}.textContent.includes('connection lost')", timeout=10_000)
             assert "approvals are queued" in page.inner_text("#headset-status")
             assert "pill-lost" in page.get_attribute("#headset-status", "class")
+            deadline = time.monotonic() + 15
+            while not offers:
+                assert time.monotonic() < deadline, "the page sent no WebRTC offer for the headset's videos"
+                page.wait_for_timeout(100)
+            media = json.loads(offers[0])["sdp"].split("\r\nm=")[1:]
+            directions = [re.search(r"a=(sendrecv|sendonly|recvonly|inactive)", m).group(1) for m in media if m.startswith("video")]
+            assert directions == ["recvonly", "recvonly"], "the page only receives the two videos, it sends none"
             browser.close()
     finally:
         if headset is not None:
             headset.close()
+        srv.stop()
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+@pytest.mark.skipif(PAGE_MISSING is not None and not REQUIRED, reason=f"{PAGE_MISSING} (PIPG_REQUIRE_BROWSER=1 fails instead)")
+def test_the_page_titles_its_targets_from_the_services_spec(tmp_path, rng):
+    """The page holds no copy of the plane titles: it shows what ``GET /api/spec`` says.
+
+    One title is changed on its way to the page (the service's real answer, edited in transit), so that
+    a page with titles of its own would show the wrong one.
+    """
+    if PAGE_MISSING is not None:
+        pytest.fail(f"PIPG_REQUIRE_BROWSER=1, but the browser test cannot run: {PAGE_MISSING}", pytrace=False)
+    from playwright.sync_api import Route, sync_playwright
+
+    from backend.settings import Settings
+    from pipeline.spec import PLANE_TITLES
+    from tests.backend.support import LiveServer, StoredResult, bearer, capture_zip, poll_until, write_result
+    from tests.console.browser_flow import CHROMIUM_ARGS
+
+    srv = LiveServer(Settings(data_dir=tmp_path / "data"), register=StoredResult(write_result(tmp_path / "r"))).start()
+    try:
+        s = httpx.post(f"{srv.url}/api/sessions").json()
+        expert = bearer(s["expert_token"])
+        upload = {**bearer(s["headset_token"]), "content-type": "application/zip"}
+        url = f"{srv.url}/api/sessions/{s['id']}"
+        httpx.post(f"{url}/captures", content=capture_zip(tmp_path, rng), headers=upload).raise_for_status()
+        job = httpx.post(f"{url}/registrations", headers=expert).json()
+        job_url = f"{srv.url}/api/jobs/{job['job_id']}"
+        poll_until(lambda: httpx.get(job_url, headers=expert).json()["state"] == "done", what="the registration job")
+        planes = [t["plane"] for t in httpx.get(f"{url}/targets", headers=expert).json()["targets"]]
+        assert "plax" in planes and len(planes) > 1
+        spec_requests: list[str] = []
+
+        def edited_spec(route: Route) -> None:
+            spec_requests.append(route.request.url)
+            spec = route.fetch().json()
+            for p in spec["planes"]:
+                if p["plane"] == "plax":
+                    p["title"] = "PLAX, as the service names it"
+            route.fulfill(json=spec)
+
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+            page = browser.new_page()
+            page.route("**/api/spec", edited_spec)
+            page.goto(f"{srv.url}/?session={s['id']}&token={s['expert_token']}")
+            page.wait_for_selector("#targets tr[data-plane=plax]", timeout=15_000)
+            shown = {p: page.inner_text(f"#targets tr[data-plane={p}] .plane-title") for p in planes}
+            browser.close()
+        assert spec_requests == [f"{srv.url}/api/spec"]
+        assert shown == {p: "PLAX, as the service names it" if p == "plax" else PLANE_TITLES[p] for p in planes}
+    finally:
         srv.stop()

@@ -69,6 +69,13 @@ def test_a_proposed_target_ignores_stale_approval_fields_and_is_drawn_at_its_pro
         ({"plane": "plax", "state": "maybe", "T_world_probe": POSE}, "unknown state"),
         ({"plane": "plax", "T_world_probe": [[1, 0], [0, 1]]}, "4x4"),
         ({"plane": "plax", "T_world_probe": [["a"] * 4] * 4}, "numeric"),
+        # A pose the service would never send: the console refuses to draw it rather than draw it skewed.
+        ({"plane": "plax", "T_world_probe": np.diag([2.0, 1, 1, 1]).tolist()}, "not a rigid transform"),
+        (
+            {"plane": "plax", "state": "approved", "T_world_probe": POSE,
+             "approval": {"approval_id": "a1", "T_world_probe": np.diag([-1.0, 1, 1, 1]).tolist()}},
+            "approval T_world_probe: not a rigid transform",
+        ),
     ],
 )
 def test_malformed_targets_are_reported(entry, message):

@@ -280,12 +280,24 @@ def _value_paths(value, path=()):
         yield from _value_paths(v, (*path, k))
 
 
-@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # 1e300 in a pose
-def test_every_malformed_manifest_value_is_a_capture_error(tmp_path, rng):
-    """Each value of the manifest replaced by each of a set of wrong values: a CaptureError or a valid load."""
-    d = _saved(tmp_path, rng)
+#: Replacements the sweep must see refused: a sweep that lets these load proves nothing about the others.
+MUST_REFUSE = [
+    (("format",), "x"),
+    (("version",), None),
+    (("views", 0, "width"), -1),
+    (("views", 0, "image"), "../../outside"),
+    (("views", 0, "K", 0, 0), "x"),
+    (("views", 0, "T_world_camera"), [[1, 2], [3]]),
+    (("views", 0, "timestamp"), None),
+]
+
+
+def _sweep_manifest(d, load) -> None:
+    """Replace each value of ``d``'s manifest by each of a set of wrong values and ``load`` it: a CaptureError
+    or a valid load, and at least the :data:`MUST_REFUSE` replacements refused."""
     original = json.loads((d / "manifest.json").read_text())
     wrong_values = [None, "x", -1, 1.5, [], {}, [[1, 2], [3]], True, "../../outside", 1e300]
+    refused = []
     for path in list(_value_paths(original)):
         for wrong in wrong_values:
             manifest = json.loads(json.dumps(original))
@@ -295,9 +307,22 @@ def test_every_malformed_manifest_value_is_a_capture_error(tmp_path, rng):
             parent[path[-1]] = wrong
             (d / "manifest.json").write_text(json.dumps(manifest))
             try:
-                load_capture(d)
-            except CaptureError:
-                pass  # anything else escapes and fails the test, naming the exception
+                load(d)
+            except CaptureError:  # anything else escapes and fails the test, naming the exception
+                refused.append((path, wrong))
+    accepted = [case for case in MUST_REFUSE if case not in refused]
+    assert not accepted, f"the loader accepted manifests it must refuse: {accepted}"
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # 1e300 in a pose
+def test_every_malformed_manifest_value_is_a_capture_error(tmp_path, rng):
+    _sweep_manifest(_saved(tmp_path, rng), load_capture)
+
+
+def test_the_manifest_sweep_fails_a_loader_that_accepts_everything(tmp_path, rng):
+    d = save_capture(small_capture(rng, n_views=2), tmp_path / "cap")  # two views: a shorter sweep, same checks
+    with pytest.raises(AssertionError, match="accepted manifests it must refuse"):
+        _sweep_manifest(d, lambda d: None)
 
 
 # --------------------------------------------------------------------------- depth-only captures, sensor origins

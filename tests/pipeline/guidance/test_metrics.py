@@ -111,3 +111,13 @@ def test_pose_errors_bundle():
         position_error([0, 0], [0, 0, 0])
     with pytest.raises(GuidanceError):
         tilt_error(np.eye(2), np.eye(3))
+
+
+def test_a_matrix_that_is_not_a_rotation_is_refused_not_measured():
+    """A mirrored or scaled frame has no tilt or spin; the errors would be numbers with no meaning."""
+    with pytest.raises(GuidanceError, match="^R_b: not a rotation"):
+        tilt_error(np.eye(3), np.diag([1.0, 1.0, -1.0]))
+    with pytest.raises(GuidanceError, match="^T_thorax_a: not a rigid transform"):
+        torso_rotation_error(pose(np.eye(3) * 1.1), pose(np.eye(3)))
+    with pytest.raises(GuidanceError, match="^T_world_probe: not a rigid transform"):
+        thorax_from_sternal_probe(pose(np.diag([-1.0, 1.0, 1.0])))

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from pipeline.registration.priors import RegistrationError
+from pipeline.registration.errors import RegistrationError
 from pipeline.registration.scene_analysis import find_bed_plane, ransac_horizontal_plane, support_mask
 
 
