@@ -247,7 +247,11 @@ def test_the_page_with_a_wrong_token_or_session_shows_an_error_and_no_scene(tmp_
                 page.wait_for_timeout(100)  # lets playwright take in the frame's navigation
             frame.wait_for_function("window.__viserSceneTree && Object.keys(window.__viserSceneTree.getState()).length > 2",
                                     timeout=60_000)  # fmt: skip
-            assert len(viewers) == 1 and len(console.viser.get_clients()) == 1
+            # viser runs its connect callbacks on its own thread after it has sent the scene: wait for them.
+            deadline = time.monotonic() + 15
+            while not (len(viewers) == 1 and len(console.viser.get_clients()) == 1):
+                assert time.monotonic() < deadline, f"viewers {len(viewers)}, clients {len(console.viser.get_clients())}"
+                page.wait_for_timeout(100)
             browser.close()
     finally:
         if console is not None:
