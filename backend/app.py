@@ -17,8 +17,8 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.routing import iter_route_contexts
 from fastapi.responses import JSONResponse
+from fastapi.routing import iter_route_contexts
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.middleware.body_limit import MAX_BODY_SIZE_SCOPE_KEY
@@ -62,11 +62,16 @@ TAGS = [
     {"name": "jobs", "description": "Long-running jobs: state, progress stream, cancellation."},
     {"name": "targets", "description": "Proposed probe targets, the expert's approvals and rejections, the audit log."},
     {"name": "webrtc", "description": "Signalling for the headset link and expert viewers."},
-    {"name": "scene", "description": "The session's 3D scene (viser), proxied: its client page, tickets, its websocket."},
+    {
+        "name": "scene",
+        "description": "The session's 3D scene (viser), proxied: its client page, tickets, its websocket.",
+    },
 ]
 
 
-def create_app(settings: Settings, *, register: RegisterFn | None = None, static_dir: Path | None = STATIC_DIR) -> FastAPI:
+def create_app(
+    settings: Settings, *, register: RegisterFn | None = None, static_dir: Path | None = STATIC_DIR
+) -> FastAPI:
     """The service for ``settings``.
 
     Args:
@@ -126,8 +131,11 @@ def create_app(settings: Settings, *, register: RegisterFn | None = None, static
     async def method_not_allowed(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         # Outside the API only the console's files answer 405, and they allow GET and HEAD.
         allowed = allowed_methods(app.router.routes, request.url.path) or ["GET", "HEAD"]
-        return JSONResponse({"detail": f"{request.method} is not allowed here; allowed: {', '.join(allowed)}"},
-                            status_code=405, headers={"Allow": ", ".join(allowed)})  # fmt: skip
+        return JSONResponse(
+            {"detail": f"{request.method} is not allowed here; allowed: {', '.join(allowed)}"},
+            status_code=405,
+            headers={"Allow": ", ".join(allowed)},
+        )
 
     for module in (system, sessions, captures, jobs, targets, webrtc, scene):
         # Bodies are counted as they stream in, whatever Content-Length says (FastAPI's limit, per route so
@@ -151,11 +159,12 @@ def _document_operator_token(app: FastAPI) -> None:
     paths = [r.path for r in iter_route_contexts(app.routes) if r.endpoint is sessions.create_session]
 
     def openapi() -> dict[str, Any]:
-        if app.openapi_schema is None:
-            schema = build()
+        schema = app.openapi_schema
+        if schema is None:
+            schema = build()  # FastAPI's, which keeps it in app.openapi_schema
             for path in paths:
                 schema["paths"][path]["post"]["security"] = [{"HTTPBearer": []}]
-        return app.openapi_schema
+        return schema
 
     app.openapi = openapi  # type: ignore[method-assign]
 

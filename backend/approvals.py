@@ -4,8 +4,8 @@ A registration proposes one probe pose per scan plane (state ``proposed``). The
 expert approves a plane's target, optionally with an adjusted pose (which must stay
 within :attr:`~backend.settings.Settings.max_adjustment_m` of the proposed position,
 i.e. on the patient), or rejects it. Decisions are stored and audited by
-:class:`~backend.storage.Storage`; this module validates them and tells the headset
-over the ``pipg`` data channel:
+:class:`~backend.storage.Storage` (its state machine is :mod:`backend.approval_store`); this
+module validates them and tells the headset over the ``pipg`` data channel:
 
 - a new approval → ``target_approved {plane, T_world_probe, approval_id, registration_id}``;
   if it replaces the plane's previous approval (another pose, or another registration of
@@ -37,24 +37,18 @@ Everything here runs on the event loop (routes, data-channel callbacks).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Generic, TypeVar, overload
 
 import numpy as np
 
+from backend.approval_store import ApprovalRecord, ApproveOutcome, RejectOutcome
 from backend.quality import MAX_OVERRIDE_REASON, override_needed_message, quality_of
-from backend.storage import (
-    Actor,
-    ApprovalRecord,
-    ApproveOutcome,
-    RegistrationRecord,
-    RejectOutcome,
-    Storage,
-    StorageError,
-    TargetRecord,
-)
+from backend.records import Actor, RegistrationRecord, TargetRecord
+from backend.storage import Storage, StorageError
 from backend.webrtc.channel import ChannelClosed
 from backend.webrtc.hub import PeerHub
 from backend.webrtc.messages import Message, TargetApproved, TargetWithdrawn, rigid_transform
@@ -92,8 +86,12 @@ class TargetState:
     reason: str | None
 
 
+#: What the store did: :class:`ApproveOutcome` or :class:`RejectOutcome`.
+OutcomeT = TypeVar("OutcomeT", ApproveOutcome, RejectOutcome)
+
+
 @dataclass(frozen=True)
-class Decision:
+class Decision(Generic[OutcomeT]):
     """The outcome of an approve or reject request.
 
     Attributes:
@@ -101,7 +99,7 @@ class Decision:
         sent: Messages sent to the headset now (0 when it is not connected: it gets them on connecting).
     """
 
-    outcome: ApproveOutcome | RejectOutcome
+    outcome: OutcomeT
     sent: int
 
 
@@ -115,8 +113,9 @@ class Approvals:
         ack_warn_s: After this long without an ack a warning is logged (the ack still counts later).
     """
 
-    def __init__(self, storage: Storage, hub: PeerHub, *, max_adjustment_m: float = MAX_ADJUSTMENT_M,
-                 ack_warn_s: float = 5.0):
+    def __init__(
+        self, storage: Storage, hub: PeerHub, *, max_adjustment_m: float = MAX_ADJUSTMENT_M, ack_warn_s: float = 5.0
+    ):
         self.storage = storage
         self.hub = hub
         self.max_adjustment_m = max_adjustment_m
@@ -125,6 +124,10 @@ class Approvals:
 
     # ------------------------------------------------------------------ queries
 
+    @overload
+    def registration(self, session_id: str, registration_id: str) -> RegistrationRecord: ...
+    @overload
+    def registration(self, session_id: str, registration_id: None = None) -> RegistrationRecord | None: ...
     def registration(self, session_id: str, registration_id: str | None = None) -> RegistrationRecord | None:
         """The session's registration ``registration_id``, or its latest one (None if it has none).
 
@@ -174,8 +177,18 @@ class Approvals:
 
     # ------------------------------------------------------------------ decisions
 
-    def approve(self, session_id: str, plane: str, actor: str | Actor, pose=None, registration_id: str | None = None,
-                client: str | None = None, *, override: bool = False, override_reason: str | None = None) -> Decision:  # fmt: skip
+    def approve(
+        self,
+        session_id: str,
+        plane: str,
+        actor: str | Actor,
+        pose=None,
+        registration_id: str | None = None,
+        client: str | None = None,
+        *,
+        override: bool = False,
+        override_reason: str | None = None,
+    ) -> Decision[ApproveOutcome]:
         """Approve ``plane``'s target of the registration (default: the latest), optionally with ``pose``.
 
         ``actor`` is who decides (the person, or a bare role); it and ``client`` (the ``X-PIPG-Client``
@@ -197,8 +210,11 @@ class Approvals:
                 raise ApprovalError(override_needed_message(reg.id, quality), 409)
             reason = (override_reason or "").strip()
             if not reason or len(reason) > MAX_OVERRIDE_REASON:
-                raise ApprovalError(f"an override needs a reason of 1 to {MAX_OVERRIDE_REASON} characters "
-                                    "(override_reason), recorded in the audit log", 422)  # fmt: skip
+                raise ApprovalError(
+                    f"an override needs a reason of 1 to {MAX_OVERRIDE_REASON} characters "
+                    "(override_reason), recorded in the audit log",
+                    422,
+                )
         if pose is not None:
             try:
                 pose = check_pose(pose)
@@ -207,13 +223,20 @@ class Approvals:
             moved = float(np.linalg.norm(pose[:3, 3] - np.asarray(target.T_world_probe)[:3, 3]))
             if moved > self.max_adjustment_m:
                 raise ApprovalError(
-                    f"the adjusted probe position is {moved * 100:.1f} cm from the proposed one; an adjustment may move "
-                    f"it at most {self.max_adjustment_m * 100:g} cm so that the probe stays on the patient "
+                    f"the adjusted probe position is {moved * 100:.1f} cm from the proposed one; an adjustment may "
+                    f"move it at most {self.max_adjustment_m * 100:g} cm so that the probe stays on the patient "
                     "(register again if the proposal is that far off)",
                     422,
                 )
-        outcome = self.storage.approve_target(reg.id, plane, actor, pose, client=client, override_reason=reason,
-                                              quality_reasons=quality["reasons"] if reason else ())  # fmt: skip
+        outcome = self.storage.approve_target(
+            reg.id,
+            plane,
+            actor,
+            pose,
+            client=client,
+            override_reason=reason,
+            quality_reasons=quality["reasons"] if reason else (),
+        )
         sent = 0
         if outcome.created:
             if outcome.superseded is not None:
@@ -221,8 +244,15 @@ class Approvals:
             sent += self._send_approval(outcome.approval)
         return Decision(outcome, sent)
 
-    def reject(self, session_id: str, plane: str, actor: str | Actor, reason: str | None = None,
-               registration_id: str | None = None, client: str | None = None) -> Decision:  # fmt: skip
+    def reject(
+        self,
+        session_id: str,
+        plane: str,
+        actor: str | Actor,
+        reason: str | None = None,
+        registration_id: str | None = None,
+        client: str | None = None,
+    ) -> Decision[RejectOutcome]:
         """Reject ``plane``'s target; an approval of it is withdrawn from the headset.
 
         Raises:
@@ -264,28 +294,37 @@ class Approvals:
             seq, fut = link.channel.send_tracked(message)
         except ChannelClosed:
             return 0
-        task = asyncio.get_running_loop().create_task(self._await_ack(session_id, message, seq, fut, on_ack),
-                                                      name=f"pipg-ack-{message.TYPE}-{seq}")  # fmt: skip
+        task = asyncio.get_running_loop().create_task(
+            self._await_ack(session_id, message, seq, fut, on_ack), name=f"pipg-ack-{message.TYPE}-{seq}"
+        )
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
         return 1
 
-    async def _await_ack(self, session_id: str, message: Message, seq: int, fut: asyncio.Future[float],
-                         on_ack: Callable[[float], object]) -> None:  # fmt: skip
+    async def _await_ack(
+        self, session_id: str, message: Message, seq: int, fut: asyncio.Future[float], on_ack: Callable[[float], object]
+    ) -> None:
         done, _ = await asyncio.wait({fut}, timeout=self.ack_warn_s)
         if not done:
-            log.warning("the headset of session %s has not acknowledged %s #%d after %g s", session_id, message.TYPE, seq,
-                        self.ack_warn_s)  # fmt: skip
+            log.warning(
+                "the headset of session %s has not acknowledged %s #%d after %g s",
+                session_id,
+                message.TYPE,
+                seq,
+                self.ack_warn_s,
+            )
         try:
             at = await fut
         except ChannelClosed:
-            log.info("%s #%d of session %s was not acknowledged before the link closed; it is sent again on reconnect",
-                     message.TYPE, seq, session_id)  # fmt: skip
+            log.info(
+                "%s #%d of session %s was not acknowledged before the link closed; it is sent again on reconnect",
+                message.TYPE,
+                seq,
+                session_id,
+            )
             return
-        try:
+        with contextlib.suppress(StorageError):  # the store closed (shutdown): undelivered, so sent again
             on_ack(at)
-        except StorageError:  # the store closed (shutdown): the message counts as undelivered and is sent again
-            pass
 
     async def stop(self) -> None:
         """Stop waiting for acks (app shutdown); unacknowledged messages are sent again on reconnect."""

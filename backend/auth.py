@@ -31,15 +31,16 @@ import hmac
 import re
 import secrets
 from dataclasses import dataclass
-from typing import Annotated, Literal, cast
+from typing import Annotated, Literal
 
 from fastapi import Depends, Header, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from backend.storage import Actor, Storage
+from pipeline.spec import SessionRole
 
-Role = Literal["headset", "expert"]
-RoleRequirement = Literal["headset", "expert", "any"]
+Role = SessionRole
+RoleRequirement = Literal[SessionRole, "any"]
 
 #: The OpenAPI security scheme; ``auto_error=False`` so that we answer 401 ourselves, with our message.
 bearer_scheme = HTTPBearer(auto_error=False, description="A session's headset or expert token")
@@ -122,7 +123,7 @@ def authenticate(storage: Storage, session_id: str, token: str | None, required:
             # Looked up by digest: a digest of a random 256-bit token leaks nothing through timing.
             named = storage.find_named_token(digest)
             if named is not None and named.session_id == session_id:
-                principal = Principal(session_id, cast(Role, named.role), named.name, named=True)
+                principal = Principal(session_id, named.role, named.name, named=True)
     if principal is None:
         if storage.find_token(digest) is None:
             raise _unauthorized("unknown bearer token")
@@ -131,8 +132,9 @@ def authenticate(storage: Storage, session_id: str, token: str | None, required:
             raise HTTPException(status.HTTP_404_NOT_FOUND, f"no such session {session_id}")
         raise HTTPException(status.HTTP_403_FORBIDDEN, "this token belongs to another session")
     if required != "any" and principal.role != required:
-        raise HTTPException(status.HTTP_403_FORBIDDEN,
-                            f"this endpoint needs the {required} token, not the {principal.role} token")  # fmt: skip
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN, f"this endpoint needs the {required} token, not the {principal.role} token"
+        )
     return principal
 
 
@@ -167,9 +169,11 @@ def authenticate_issuer(storage: Storage, operator_token: str | None, session_id
         raise HTTPException(status.HTTP_403_FORBIDDEN, "this server issues named tokens only with the operator token")
     who = authenticate(storage, session_id, token, "expert")
     if who.named:
-        raise HTTPException(status.HTTP_403_FORBIDDEN,
-                            f"a named token cannot issue tokens (this one is {who.name!r}'s); ask whoever holds "
-                            "the session's own expert token")  # fmt: skip
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            f"a named token cannot issue tokens (this one is {who.name!r}'s); ask whoever holds "
+            "the session's own expert token",
+        )
     return who.actor()
 
 
@@ -178,8 +182,9 @@ def check_operator(expected: str | None, token: str | None) -> None:
     if expected is None:
         return
     if not token:
-        raise _unauthorized("this server requires the operator token to create sessions "
-                            "(send 'Authorization: Bearer <operator token>')")  # fmt: skip
+        raise _unauthorized(
+            "this server requires the operator token to create sessions (send 'Authorization: Bearer <operator token>')"
+        )
     if not _is_operator(expected, token):
         raise HTTPException(status.HTTP_403_FORBIDDEN, "wrong operator token")
 
@@ -195,9 +200,11 @@ def require_operator(
     """
     expected: str | None = request.app.state.settings.operator_token
     if expected is None:
-        raise HTTPException(status.HTTP_403_FORBIDDEN,
-                            "this server has no operator token, so it serves no operator records; start it with "
-                            "--operator-token, or read them where the data lives with 'pipg audit'")  # fmt: skip
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            "this server has no operator token, so it serves no operator records; start it with "
+            "--operator-token, or read them where the data lives with 'pipg audit'",
+        )
     token = credentials.credentials if credentials else None
     if not token:
         raise _missing_token(request)
@@ -246,9 +253,13 @@ def require_role(required: RoleRequirement):
 
 
 def client_name(
-    x_pipg_client: str | None = Header(None, alias=CLIENT_HEADER, description="the calling program, for the audit log",
-                                       # Documented only: the check below answers 400 with the rule, not a 422.
-                                       json_schema_extra={"pattern": f"^{CLIENT_NAME.pattern}$"}),
+    x_pipg_client: str | None = Header(
+        None,
+        alias=CLIENT_HEADER,
+        description="the calling program, for the audit log",
+        # Documented only: the check below answers 400 with the rule, not a 422.
+        json_schema_extra={"pattern": f"^{CLIENT_NAME.pattern}$"},
+    ),
 ) -> str | None:
     """A FastAPI dependency: the request's ``X-PIPG-Client`` name (None if not sent).
 
@@ -259,9 +270,11 @@ def client_name(
         return None
     name = x_pipg_client.strip()
     if not CLIENT_NAME.fullmatch(name):
-        raise HTTPException(status.HTTP_400_BAD_REQUEST,
-                            f"{CLIENT_HEADER} must be 1 to 64 characters (letters, digits, space and ._:/()+-), "
-                            f"starting with a letter or digit; got {x_pipg_client[:80]!r}")  # fmt: skip
+        raise HTTPException(
+            status.HTTP_400_BAD_REQUEST,
+            f"{CLIENT_HEADER} must be 1 to 64 characters (letters, digits, space and ._:/()+-), "
+            f"starting with a letter or digit; got {x_pipg_client[:80]!r}",
+        )
     return name
 
 
@@ -274,5 +287,6 @@ def require_issuer(
     token = credentials.credentials if credentials else None
     if not token:
         raise _missing_token(request)
-    return authenticate_issuer(_storage(request), request.app.state.settings.operator_token,
-                               request.path_params["session_id"], token)  # fmt: skip
+    return authenticate_issuer(
+        _storage(request), request.app.state.settings.operator_token, request.path_params["session_id"], token
+    )

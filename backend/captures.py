@@ -22,7 +22,7 @@ import asyncio
 import contextlib
 import hashlib
 import logging
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncGenerator, Iterator
 from pathlib import Path
 
 from fastapi import HTTPException, Request
@@ -80,9 +80,12 @@ class UploadSlots:
             HTTPException: 503 with ``Retry-After`` while all slots are taken.
         """
         if self.active >= self.limit:
-            raise HTTPException(503, f"{self.limit} capture uploads are in progress, the most this server takes at "
-                                     f"once; retry in {RETRY_AFTER_S} s",
-                                headers={"Retry-After": str(RETRY_AFTER_S), "Connection": "close"})  # fmt: skip
+            raise HTTPException(
+                503,
+                f"{self.limit} capture uploads are in progress, the most this server takes at "
+                f"once; retry in {RETRY_AFTER_S} s",
+                headers={"Retry-After": str(RETRY_AFTER_S), "Connection": "close"},
+            )
         self.active += 1
         try:
             yield
@@ -102,7 +105,7 @@ class _UploadBody:
         self.read_timeout_s = read_timeout_s
         self.received = 0
 
-    async def chunks(self) -> AsyncIterator[bytes]:
+    async def chunks(self) -> AsyncGenerator[bytes, None]:
         stream = self._request.stream()
         while True:
             try:
@@ -147,9 +150,16 @@ async def _stage_form(body: _UploadBody, request: Request, dest: Path) -> str:
         await form.close()
 
 
-async def receive_capture(request: Request, storage: Storage, session_id: str, limit: int,
-                          limits: CaptureLimits = CaptureLimits(), *, read_timeout_s: float = 30.0,
-                          slots: UploadSlots | None = None) -> CaptureRecord:  # fmt: skip
+async def receive_capture(
+    request: Request,
+    storage: Storage,
+    session_id: str,
+    limit: int,
+    limits: CaptureLimits = CaptureLimits(),
+    *,
+    read_timeout_s: float = 30.0,
+    slots: UploadSlots | None = None,
+) -> CaptureRecord:
     """Store the capture in ``request``'s body for ``session_id``, or raise an HTTPException.
 
     Args:
@@ -166,7 +176,8 @@ async def receive_capture(request: Request, storage: Storage, session_id: str, l
     if ctype not in RAW_TYPES and ctype != "multipart/form-data":
         raise HTTPException(
             415,
-            f"send the capture .zip as application/zip (or multipart/form-data field {FORM_FIELD!r}), not {ctype or 'no content type'}",
+            f"send the capture .zip as application/zip (or multipart/form-data field {FORM_FIELD!r}), "
+            f"not {ctype or 'no content type'}",
         )
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > limit:
@@ -175,8 +186,9 @@ async def receive_capture(request: Request, storage: Storage, session_id: str, l
         return await _receive(request, storage, session_id, ctype, _UploadBody(request, limit, read_timeout_s), limits)
 
 
-async def _receive(request: Request, storage: Storage, session_id: str, ctype: str, body: _UploadBody,
-                   limits: CaptureLimits) -> CaptureRecord:  # fmt: skip
+async def _receive(
+    request: Request, storage: Storage, session_id: str, ctype: str, body: _UploadBody, limits: CaptureLimits
+) -> CaptureRecord:
     staged = storage.staging_path(".zip")
     try:
         try:
@@ -184,10 +196,17 @@ async def _receive(request: Request, storage: Storage, session_id: str, ctype: s
         except UploadTooLarge:
             raise _too_large(body.limit) from None
         except UploadStalled:
-            log.info("capture upload to session %s: no data for %g s after %d bytes; abandoned",
-                     session_id, body.read_timeout_s, body.received)  # fmt: skip
-            raise HTTPException(408, f"the upload stalled: no data for {body.read_timeout_s:g} s; send it again",
-                                headers={"Connection": "close"}) from None  # fmt: skip
+            log.info(
+                "capture upload to session %s: no data for %g s after %d bytes; abandoned",
+                session_id,
+                body.read_timeout_s,
+                body.received,
+            )
+            raise HTTPException(
+                408,
+                f"the upload stalled: no data for {body.read_timeout_s:g} s; send it again",
+                headers={"Connection": "close"},
+            ) from None
         except ClientDisconnect:
             log.info("capture upload to session %s: the client disconnected after %d bytes", session_id, body.received)
             raise HTTPException(400, "the client disconnected during the upload") from None
@@ -200,10 +219,16 @@ async def _receive(request: Request, storage: Storage, session_id: str, ctype: s
         await run_in_threadpool(fsync_file, staged)
         return await run_in_threadpool(
             lambda: storage.store_capture(
-                session_id, staged, sha256=digest, n_views=len(capture.views), n_points=len(capture.pointcloud),
-                n_priors=len(capture.priors), posture_hint=capture.posture_hint, simulation=capture.is_simulation,
+                session_id,
+                staged,
+                sha256=digest,
+                n_views=len(capture.views),
+                n_points=len(capture.pointcloud),
+                n_priors=len(capture.priors),
+                posture_hint=capture.posture_hint,
+                simulation=capture.is_simulation,
             )
-        )  # fmt: skip
+        )
     except OSError as e:  # staging on a full disk (a full disk in the store raises StorageFull itself)
         if is_disk_full(e):
             raise StorageFull("the upload was not stored") from e

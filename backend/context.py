@@ -48,7 +48,7 @@ class AppContext:
     pipeline_import: asyncio.Future | None = None  # the background import of the registration pipeline
 
     @classmethod
-    async def start(cls, settings: Settings, register: RegisterFn | None = None) -> "AppContext":
+    async def start(cls, settings: Settings, register: RegisterFn | None = None) -> AppContext:
         storage = Storage.open(settings.data_dir, disk_reserve_bytes=settings.disk_reserve_bytes)
         jobs = JobRunner(storage, settings.max_concurrent_jobs)
         jobs.start(asyncio.get_running_loop())
@@ -62,7 +62,9 @@ class AppContext:
                 heartbeat_timeout_s=settings.heartbeat_timeout_s,
             )
         )
-        approvals = Approvals(storage, hub, max_adjustment_m=settings.max_adjustment_m, ack_warn_s=settings.ack_timeout_s)
+        approvals = Approvals(
+            storage, hub, max_adjustment_m=settings.max_adjustment_m, ack_warn_s=settings.ack_timeout_s
+        )
         registrations = Registrations(storage, jobs, register, settings.capture_limits)
         ctx = cls(settings, storage, jobs, hub, registrations, approvals, asyncio.get_running_loop())
         jobs.add_listener(ctx._forward_job)
@@ -79,7 +81,9 @@ class AppContext:
 
     async def stop(self) -> None:
         if self.pipeline_import is not None:
-            await asyncio.wait({self.pipeline_import})  # an import cannot be interrupted; it is quick once torch is loaded
+            await asyncio.wait(
+                {self.pipeline_import}
+            )  # an import cannot be interrupted; it is quick once torch is loaded
         await self.hub.close_all()
         await self.approvals.stop()
         await self.jobs.shutdown()

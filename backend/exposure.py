@@ -7,22 +7,12 @@ must listen on loopback only; ``--insecure-open-sessions`` is the explicit way p
 
 from __future__ import annotations
 
-import ipaddress
 import logging
 
 from pipeline.errors import PipgError
+from pipeline.netaddr import is_loopback
 
 log = logging.getLogger(__name__)
-
-
-def is_loopback(host: str) -> bool:
-    """Whether ``host`` is a loopback address (a host name may resolve to any interface: not loopback)."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def check_exposure(host: str, operator_token: str | None, insecure_open_sessions: bool) -> None:
@@ -34,9 +24,11 @@ def check_exposure(host: str, operator_token: str | None, insecure_open_sessions
     if operator_token is not None or is_loopback(host):
         return
     if not insecure_open_sessions:
-        raise PipgError(f"refusing to serve {host} without an operator token: anyone who can reach it could create "
-                        "sessions. Set --operator-token (or $PIPG_OPERATOR_TOKEN), bind 127.0.0.1, or pass "
-                        "--insecure-open-sessions to accept that")  # fmt: skip
+        raise PipgError(
+            f"refusing to serve {host} without an operator token: anyone who can reach it could create "
+            "sessions. Set --operator-token (or $PIPG_OPERATOR_TOKEN), bind 127.0.0.1, or pass "
+            "--insecure-open-sessions to accept that"
+        )
     log.warning("--insecure-open-sessions: anyone who can reach %s can create sessions", host)
 
 

@@ -3,7 +3,8 @@
 It is the demo's headset and the protocol's executable documentation (docs/protocol.md):
 everything a real headset does, in order, with aiortc and httpx:
 
-1. simulate a patient and a capture (``pipeline.synthetic``; every image says SIMULATION, burnt in by ``pipeline.synthetic.render.burn_label``);
+1. simulate a patient and a capture (``pipeline.synthetic``; every image says SIMULATION, burnt in by
+   ``pipeline.synthetic.render.burn_label``);
 2. optionally create the session (``POST /api/sessions``) and print both tokens;
 3. connect over WebRTC (:class:`backend.webrtc.client.HeadsetClient`): two send-only video
    tracks, first-person camera then ultrasound, and the ``pipg`` data channel; ``hello``;
@@ -172,8 +173,16 @@ class FirstPersonPath:
         hfov_deg: Horizontal field of view of the rendering camera.
     """
 
-    def __init__(self, scene, poses: Sequence[np.ndarray], width: int = 320, height: int = 240, n_frames: int = 48,
-                 seconds: float = 12.0, hfov_deg: float = 65.0):  # fmt: skip
+    def __init__(
+        self,
+        scene,
+        poses: Sequence[np.ndarray],
+        width: int = 320,
+        height: int = 240,
+        n_frames: int = 48,
+        seconds: float = 12.0,
+        hfov_deg: float = 65.0,
+    ):
         from pipeline.synthetic.headset import Intrinsics
 
         if len(poses) < 2:
@@ -193,7 +202,9 @@ class FirstPersonPath:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         placeholder = np.full((height, width, 3), 40, np.uint8)
-        cv2.putText(placeholder, "rendering...", (width // 3, height // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (200, 200, 200), 1)
+        cv2.putText(
+            placeholder, "rendering...", (width // 3, height // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (200, 200, 200), 1
+        )
         self._placeholder = burn_label(placeholder)
 
     def start(self) -> None:
@@ -251,17 +262,18 @@ class SimVideoTrack(VideoStreamTrack):
         super().__init__()
         self._source = source
         self.fps = fps
-        self._start: float | None = None
+        # Not aiortc's ``_start``, which paces its own ``next_timestamp`` (not used here).
+        self._started_at: float | None = None
         self.sent = 0
 
     async def recv(self) -> av.VideoFrame:
         if self.readyState != "live":
             raise MediaStreamError
         now = time.monotonic()
-        if self._start is None:
-            self._start = now
+        if self._started_at is None:
+            self._started_at = now
         else:
-            wait = self._start + self.sent / self.fps - now
+            wait = self._started_at + self.sent / self.fps - now
             if wait > 0:
                 await asyncio.sleep(wait)
         t = self.sent / self.fps
@@ -345,9 +357,11 @@ def describe_target(msg: TargetApproved) -> str:
     T = np.asarray(msg.T_world_probe)
     p = T[:3, 3] * 1000
     q = wxyz(T[:3, :3])
-    return (f"{msg.plane}: position ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm, "
-            f"wxyz ({q[0]:.4f}, {q[1]:.4f}, {q[2]:.4f}, {q[3]:.4f}), approval {msg.approval_id}"
-            + (" (override of a low-confidence registration)" if msg.override else ""))  # fmt: skip
+    return (
+        f"{msg.plane}: position ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm, "
+        f"wxyz ({q[0]:.4f}, {q[1]:.4f}, {q[2]:.4f}, {q[3]:.4f}), approval {msg.approval_id}"
+        + (" (override of a low-confidence registration)" if msg.override else "")
+    )
 
 
 class _Printer:
@@ -431,7 +445,9 @@ async def run_headset(config: HeadsetSimConfig, *, case=None, out: Callable[[str
         session_id, token = config.session_id, config.token
         if config.create:
             headers = {"Authorization": f"Bearer {config.operator_token}"} if config.operator_token else {}
-            s = await _post(http, f"{base}/api/sessions", "create a session", json={"label": "headset-sim"}, headers=headers)
+            s = await _post(
+                http, f"{base}/api/sessions", "create a session", json={"label": "headset-sim"}, headers=headers
+            )
             session_id, token = s["id"], s["headset_token"]
             out(f"session: {s['id']}")
             out(f"headset_token: {s['headset_token']}")
@@ -443,8 +459,10 @@ async def run_headset(config: HeadsetSimConfig, *, case=None, out: Callable[[str
             out(f"simulating a {config.posture} patient (seed {config.seed}, preset {config.preset}) — SIMULATION")
             t0 = time.perf_counter()
             case = await asyncio.to_thread(simulate_case, config)
-            out(f"simulated in {time.perf_counter() - t0:.1f} s: {len(case.capture.views)} views, "
-                f"{len(case.capture.pointcloud)} points")  # fmt: skip
+            out(
+                f"simulated in {time.perf_counter() - t0:.1f} s: {len(case.capture.views)} views, "
+                f"{len(case.capture.pointcloud)} points"
+            )
         capture_zip = await asyncio.to_thread(_zip_capture, case.capture)
 
         width, height = config.size
@@ -472,15 +490,25 @@ async def run_headset(config: HeadsetSimConfig, *, case=None, out: Callable[[str
             out(f"connected: streaming first-person and ultrasound video ({width}x{height} at {config.fps:g} fps)")
             poses = asyncio.get_running_loop().create_task(_send_poses(client, path, tracks[0], config.pose_interval_s))
 
-            up = await _post(http, f"{base}/api/sessions/{session_id}/captures", "upload the capture",
-                             content=capture_zip, headers={**auth, "content-type": "application/zip"})  # fmt: skip
+            up = await _post(
+                http,
+                f"{base}/api/sessions/{session_id}/captures",
+                "upload the capture",
+                content=capture_zip,
+                headers={**auth, "content-type": "application/zip"},
+            )
             capture_id = up["capture_id"]
             out(f"uploaded capture {capture_id} ({len(capture_zip) / 1e6:.1f} MB)")
             await client.channel.request(CaptureReady(capture_id))
             job_id = None
             if config.request_registration:
-                job = await _post(http, f"{base}/api/sessions/{session_id}/registrations", "start the registration",
-                                  json={"capture_id": capture_id}, headers=auth)  # fmt: skip
+                job = await _post(
+                    http,
+                    f"{base}/api/sessions/{session_id}/registrations",
+                    "start the registration",
+                    json={"capture_id": capture_id},
+                    headers=auth,
+                )
                 job_id = job["job_id"]
                 out(f"registration requested: job {job_id}")
             else:

@@ -41,7 +41,8 @@ def _trim(text: str) -> str:
 
 
 def _scalar(value: Any) -> Any:
-    """A ``ctx`` value as JSON: numbers and booleans as they are (non-finite ones by name), anything else as trimmed text."""
+    """A ``ctx`` value as JSON: numbers and booleans as they are (non-finite ones by name), anything else as
+    trimmed text."""
     if value is None or isinstance(value, (bool, int)):
         return value
     if isinstance(value, float):

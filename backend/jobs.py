@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import dataclasses
 import json
 import logging
@@ -34,6 +35,7 @@ from typing import Any
 
 from backend.storage import JobRecord, Storage, StorageError
 from pipeline.errors import PipgError
+from pipeline.spec import TERMINAL_JOB_STATES, JobStateName
 
 log = logging.getLogger(__name__)
 
@@ -69,7 +71,7 @@ class Progress:
     once cancellation was requested: that is how a job stops.
     """
 
-    def __init__(self, runner: "JobRunner", job_id: str, cancel: threading.Event):
+    def __init__(self, runner: JobRunner, job_id: str, cancel: threading.Event):
         self.job_id = job_id
         self._runner = runner
         self._cancel = cancel
@@ -231,7 +233,7 @@ class JobRunner:
             while not rec.terminal:
                 try:
                     item = await asyncio.wait_for(q.get(), heartbeat_s) if heartbeat_s else await q.get()
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     yield None
                     continue
                 if item is None:  # shutdown
@@ -289,7 +291,11 @@ class JobRunner:
             pass
         self._publish_threadsafe(job_id)
 
-    def _finish(self, job_id: str, **fields: Any) -> None:
+    def _finish(self, job_id: str, state: JobStateName, **fields: Any) -> None:
+        """End a live job in ``state``, one of the terminal states."""
+        if state not in TERMINAL_JOB_STATES:
+            raise ValueError(f"a job ends done, failed or cancelled, not {state!r}")
+        fields["state"] = state
         with self._lock:
             a = self._active.get(job_id)
             if a is not None:  # the last progress may not have been written yet
@@ -313,10 +319,8 @@ class JobRunner:
         loop = self._loop
         if loop is None or loop.is_closed():
             return
-        try:
+        with contextlib.suppress(RuntimeError):  # loop closed between the check and the call
             loop.call_soon_threadsafe(self._publish, item)
-        except RuntimeError:  # loop closed between the check and the call
-            pass
 
     def _publish(self, item: tuple[int, JobRecord]) -> None:
         rec = item[1]

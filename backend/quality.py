@@ -48,8 +48,11 @@ def normalize_quality(raw: Any) -> dict[str, Any]:
     if raw is None:
         return copy.deepcopy(_NOT_ASSESSED)
     if not isinstance(raw, Mapping):
-        return {"ok": False, "assessed": True,
-                "reasons": [f"the registration's quality assessment is unreadable (a {type(raw).__name__}, not an object)"]}  # fmt: skip
+        return {
+            "ok": False,
+            "assessed": True,
+            "reasons": [f"the registration's quality assessment is unreadable (a {type(raw).__name__}, not an object)"],
+        }
     out = {k: v for k, v in raw.items() if k not in ("ok", "assessed", "reasons")}
     reasons = raw.get("reasons")
     reasons = [str(r) for r in reasons] if isinstance(reasons, list) else []
@@ -67,11 +70,19 @@ def _quality_at(result_json: str) -> dict[str, Any]:
     try:
         doc = json.loads(Path(result_json).read_text())
     except (OSError, ValueError) as e:
-        return {"ok": False, "assessed": False,
-                "reasons": [f"the registration's result.json cannot be read ({type(e).__name__}), so its quality is unknown"]}  # fmt: skip
+        return {
+            "ok": False,
+            "assessed": False,
+            "reasons": [
+                f"the registration's result.json cannot be read ({type(e).__name__}), so its quality is unknown"
+            ],
+        }
     if not isinstance(doc, Mapping):
-        return {"ok": False, "assessed": False,
-                "reasons": ["the registration's result.json is not a JSON object, so its quality is unknown"]}  # fmt: skip
+        return {
+            "ok": False,
+            "assessed": False,
+            "reasons": ["the registration's result.json is not a JSON object, so its quality is unknown"],
+        }
     return normalize_quality(doc.get("quality"))
 
 
@@ -85,6 +96,6 @@ def override_needed_message(registration_id: str, quality: Mapping[str, Any]) ->
     reasons = "; ".join(quality.get("reasons") or []) or "no reason given"
     return (
         f"registration {registration_id} is low-confidence: its quality check failed ({reasons}). Check the "
-        "targets against the patient; to approve anyway send {\"override\": true, \"override_reason\": \"<why>\"} "
+        'targets against the patient; to approve anyway send {"override": true, "override_reason": "<why>"} '
         f"(at most {MAX_OVERRIDE_REASON} characters; recorded in the audit log), or register again"
     )

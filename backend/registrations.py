@@ -24,6 +24,7 @@ pipeline intends, so only the first registration in a process pays for loading i
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 from collections.abc import Callable
@@ -36,7 +37,7 @@ from backend.quality import quality_of
 from backend.storage import Actor, CaptureRecord, JobRecord, Storage
 from pipeline.capture import CaptureLimits
 from pipeline.errors import PipgError
-from pipeline.spec import MODES, PRESETS, PRIORS
+from pipeline.spec import MODES, PRESETS, PRIORS, Mode, Preset, PriorsName
 
 REGISTRATION_JOB = "registration"
 
@@ -77,14 +78,16 @@ class RegistrationOptions:
         preset: Which scan planes each posture offers: ``paper``, ``reachable`` or ``all``.
     """
 
-    mode: str = "full"
-    priors: str = "auto"
-    preset: str = "paper"
+    mode: Mode = "full"
+    priors: PriorsName = "auto"
+    preset: Preset = "paper"
 
     def __post_init__(self) -> None:
         for name, allowed in (("mode", MODES), ("priors", PRIORS), ("preset", PRESETS)):
             if getattr(self, name) not in allowed:
-                raise PipgError(f"unknown registration {name} {getattr(self, name)!r}; choose one of {', '.join(allowed)}")
+                raise PipgError(
+                    f"unknown registration {name} {getattr(self, name)!r}; choose one of {', '.join(allowed)}"
+                )
 
     def to_config(self):
         """The ``pipeline.registration.RegistrationConfig`` of these options."""
@@ -117,12 +120,13 @@ def summary_of(result_dir: Path) -> dict[str, Any]:
 def _targets(result_dir: Path) -> list[dict[str, Any]]:
     path = result_dir / "targets.json"
     try:
-        doc = json.loads(path.read_text())
-        targets = doc["targets"]
-        assert isinstance(targets, list)
+        targets = json.loads(path.read_text())["targets"]
+        if not isinstance(targets, list):
+            raise TypeError(f"'targets' is a {type(targets).__name__}, not a list")
         for t in targets:
-            assert isinstance(t["plane"], str) and len(t["T_world_probe"]) == 4
-    except (OSError, ValueError, KeyError, TypeError, AssertionError) as e:
+            if not isinstance(t["plane"], str) or len(t["T_world_probe"]) != 4:
+                raise ValueError(f"target {t['plane']!r} needs a plane name and a 4x4 T_world_probe")
+    except (OSError, ValueError, KeyError, TypeError) as e:
         raise PipgError(f"the registration result has no valid targets.json ({type(e).__name__}: {e})") from None
     return targets
 
@@ -153,11 +157,17 @@ def _check_priors(options: RegistrationOptions, capture: CaptureRecord) -> None:
     if capture.n_priors > 0:
         return
     if options.priors == "capture":
-        raise RegistrationRequestError(f"priors 'capture' need a capture with priors, and capture {capture.id} has "
-                                       "none; use priors auto or pointcloud", 422)  # fmt: skip
+        raise RegistrationRequestError(
+            f"priors 'capture' need a capture with priors, and capture {capture.id} has "
+            "none; use priors auto or pointcloud",
+            422,
+        )
     if options.mode == "rgb_only":
-        raise RegistrationRequestError(f"mode rgb_only fits the capture's RGB priors alone, and capture {capture.id} "
-                                       "has none; use mode full or icp_only", 422)  # fmt: skip
+        raise RegistrationRequestError(
+            f"mode rgb_only fits the capture's RGB priors alone, and capture {capture.id} "
+            "has none; use mode full or icp_only",
+            422,
+        )
 
 
 class Registrations:
@@ -171,8 +181,13 @@ class Registrations:
             the same ones, so that what was accepted is never refused later.
     """
 
-    def __init__(self, storage: Storage, runner: JobRunner, register: RegisterFn | None = None,
-                 capture_limits: CaptureLimits | None = None):  # fmt: skip
+    def __init__(
+        self,
+        storage: Storage,
+        runner: JobRunner,
+        register: RegisterFn | None = None,
+        capture_limits: CaptureLimits | None = None,
+    ):
         self.storage = storage
         self.runner = runner
         self._register = register
@@ -190,14 +205,18 @@ class Registrations:
 
         An unavailable pipeline is reported by the first request (503), not here.
         """
-        try:
+        with contextlib.suppress(RegistrationUnavailable):
             self.resolve()
-        except RegistrationUnavailable:
-            pass
 
-    def start(self, session_id: str, capture_id: str | None = None,
-              options: RegistrationOptions = RegistrationOptions(), *,
-              requested_by: str | Actor | None = None, client: str | None = None) -> JobRecord:  # fmt: skip
+    def start(
+        self,
+        session_id: str,
+        capture_id: str | None = None,
+        options: RegistrationOptions = RegistrationOptions(),
+        *,
+        requested_by: str | Actor | None = None,
+        client: str | None = None,
+    ) -> JobRecord:
         """Queue a registration of ``capture_id`` (default: the session's latest capture).
 
         The job's params are ``{"capture_id", "mode", "priors", "preset"}``; its result
@@ -210,6 +229,7 @@ class Registrations:
                 options that this capture cannot satisfy (422: it has no priors to use).
             RegistrationUnavailable: no registration pipeline.
         """
+        capture: CaptureRecord | None
         if capture_id is None:
             captures = self.storage.list_captures(session_id)
             if not captures:
@@ -235,14 +255,25 @@ class Registrations:
             try:
                 result.save(staged)
                 targets = _targets(staged)
-                rec = storage.store_registration(session_id, capture.id, getattr(progress, "job_id", None), staged,
-                                                 summary_of(staged), targets, requested_by=requested_by,
-                                                 client=client)  # fmt: skip
+                rec = storage.store_registration(
+                    session_id,
+                    capture.id,
+                    getattr(progress, "job_id", None),
+                    staged,
+                    summary_of(staged),
+                    targets,
+                    requested_by=requested_by,
+                    client=client,
+                )
             finally:
                 if staged.exists():
                     shutil.rmtree(staged, ignore_errors=True)
             # The verdict rides with the result so that whoever follows the job learns at once
             # whether the new registration is low-confidence.
-            return {"registration_id": rec.id, "targets": len(targets), "quality": quality_of(storage.abspath(rec.path))}
+            return {
+                "registration_id": rec.id,
+                "targets": len(targets),
+                "quality": quality_of(storage.abspath(rec.path)),
+            }
 
         return self.runner.submit(session_id, REGISTRATION_JOB, job, {"capture_id": capture.id, **options.to_json()})

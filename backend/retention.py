@@ -22,12 +22,31 @@ from backend.schemas import (
 from backend.storage import Storage
 
 #: Columns of the CSV export, one row per audit entry; ``details`` is the entry's JSON object.
-CSV_COLUMNS = ("session_id", "id", "time", "time_utc", "actor", "actor_name", "client", "action", "plane",
-               "registration_id", "details")  # fmt: skip
+CSV_COLUMNS = (
+    "session_id",
+    "id",
+    "time",
+    "time_utc",
+    "actor",
+    "actor_name",
+    "client",
+    "action",
+    "plane",
+    "registration_id",
+    "details",
+)
 
 #: Columns of the CSV list of tombstones, one row per deleted session.
-LIST_COLUMNS = ("id", "label", "created_at", "deleted_at", "deleted_at_utc", "deleted_by_role", "deleted_by_name",
-                "deleted_by_client")  # fmt: skip
+LIST_COLUMNS = (
+    "id",
+    "label",
+    "created_at",
+    "deleted_at",
+    "deleted_at_utc",
+    "deleted_by_role",
+    "deleted_by_name",
+    "deleted_by_client",
+)
 
 EXPORT_FORMATS = ("json", "csv")
 
@@ -55,8 +74,21 @@ def record_csv(record: SessionRecordExport) -> str:
     writer = csv.writer(out, lineterminator="\n")
     writer.writerow(CSV_COLUMNS)
     for e in record.entries:
-        writer.writerow([record.session.id, e.id, repr(e.time), _utc(e.time), e.actor, e.actor_name, e.client or "", e.action,
-                         e.plane or "", e.registration_id or "", json.dumps(e.details, separators=(",", ":"))])  # fmt: skip
+        writer.writerow(
+            [
+                record.session.id,
+                e.id,
+                repr(e.time),
+                _utc(e.time),
+                e.actor,
+                e.actor_name,
+                e.client or "",
+                e.action,
+                e.plane or "",
+                e.registration_id or "",
+                json.dumps(e.details, separators=(",", ":")),
+            ]
+        )
     return out.getvalue()
 
 
@@ -80,6 +112,16 @@ def render_list(listing: DeletedSessionList, fmt: str) -> str:
     writer = csv.writer(out, lineterminator="\n")
     writer.writerow(LIST_COLUMNS)
     for d in listing.sessions:
-        writer.writerow([d.id, d.label or "", repr(d.created_at), repr(d.deleted_at), _utc(d.deleted_at),
-                         d.deleted_by.role, d.deleted_by.name, d.deleted_by.client or ""])  # fmt: skip
+        writer.writerow(
+            [
+                d.id,
+                d.label or "",
+                repr(d.created_at),
+                repr(d.deleted_at),
+                _utc(d.deleted_at),
+                d.deleted_by.role,
+                d.deleted_by.name,
+                d.deleted_by.client or "",
+            ]
+        )
     return out.getvalue()

@@ -67,8 +67,10 @@ class SceneRegistry:
                 service's authentication), or ``port`` is not a TCP port.
         """
         if not is_loopback(host):
-            raise ValueError(f"a 3D scene must listen on a loopback address, not {host!r}: the service proxies it "
-                             "and checks the expert's credential; viser itself checks none")  # fmt: skip
+            raise ValueError(
+                f"a 3D scene must listen on a loopback address, not {host!r}: the service proxies it "
+                "and checks the expert's credential; viser itself checks none"
+            )
         if not 0 < port < 65536:
             raise ValueError(f"not a TCP port: {port}")
         endpoint = SceneEndpoint(host, port)

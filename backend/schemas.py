@@ -20,7 +20,7 @@ from backend.storage import (
     RegistrationRecord,
 )
 from backend.webrtc.messages import ProtocolError, rigid_transform
-from pipeline.spec import JobStateName, Mode, Posture, Preset, PriorsName, ResultFile, TargetStateName
+from pipeline.spec import JobStateName, Mode, Posture, Preset, PriorsName, ResultFile, SessionRole, TargetStateName
 
 Matrix4 = list[list[float]]
 
@@ -34,10 +34,10 @@ class ErrorResponse(BaseModel):
 class ValidationIssue(BaseModel):
     """One problem the framework found in a request (its validation error, without the offending input)."""
 
-    loc: list[str | int] = Field(description="where: e.g. [\"body\", \"T_world_probe\", 3, 0]")
+    loc: list[str | int] = Field(description='where: e.g. ["body", "T_world_probe", 3, 0]')
     msg: str
     type: str = Field(examples=["missing", "literal_error", "json_invalid"])
-    ctx: dict[str, Any] | None = Field(None, description="the rule that failed, e.g. {\"max_length\": 200}")
+    ctx: dict[str, Any] | None = Field(default=None, description='the rule that failed, e.g. {"max_length": 200}')
 
 
 class UnprocessableResponse(BaseModel):
@@ -77,7 +77,7 @@ class Spec(BaseModel):
 
 class SessionCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    label: str | None = Field(None, max_length=200, description="free-form label shown in the console")
+    label: str | None = Field(default=None, max_length=200, description="free-form label shown in the console")
 
 
 class SessionCreated(BaseModel):
@@ -98,9 +98,13 @@ class TokenIssue(BaseModel):
     """A token for one person: the audit log records this name with everything the token does."""
 
     model_config = ConfigDict(extra="forbid")
-    name: str = Field(min_length=1, max_length=100, examples=["Dr. Ada Lovelace"],
-                      description="the person, as the audit log shows them")  # fmt: skip
-    role: Literal["headset", "expert"] = Field("expert", description="what the token authorises, as a session's own token")
+    name: str = Field(
+        min_length=1,
+        max_length=100,
+        examples=["Dr. Ada Lovelace"],
+        description="the person, as the audit log shows them",
+    )
+    role: SessionRole = Field(default="expert", description="what the token authorises, as a session's own token")
 
     @field_validator("name")
     @classmethod
@@ -109,8 +113,10 @@ class TokenIssue(BaseModel):
         if not v or not v.isprintable():
             raise ValueError("name must be printable text (no control characters), not blank")
         if v.lower() in RESERVED_NAMES:
-            raise ValueError(f"{v!r} is reserved: the audit log uses it for a session's own tokens, the operator "
-                             "and the service; give the person's name")  # fmt: skip
+            raise ValueError(
+                f"{v!r} is reserved: the audit log uses it for a session's own tokens, the operator "
+                "and the service; give the person's name"
+            )
         return v
 
 
@@ -120,7 +126,7 @@ class TokenIssued(BaseModel):
     id: str = Field(description="the token's id (not a secret), as the token_issued audit entry names it")
     session_id: str
     name: str
-    role: Literal["headset", "expert"]
+    role: SessionRole
     token: str = Field(description="give to that person; authorises the role's endpoints of this session")
     created_at: float
 
@@ -137,9 +143,18 @@ class CaptureInfo(BaseModel):
     simulation: bool = Field(description="true for a simulator capture (synthetic patient)")
 
     @classmethod
-    def of(cls, c: CaptureRecord) -> "CaptureInfo":
-        return cls(id=c.id, created_at=c.created_at, size_bytes=c.size_bytes, sha256=c.sha256, n_views=c.n_views,
-                   n_points=c.n_points, n_priors=c.n_priors, posture_hint=c.posture_hint, simulation=c.simulation)  # fmt: skip
+    def of(cls, c: CaptureRecord) -> CaptureInfo:
+        return cls(
+            id=c.id,
+            created_at=c.created_at,
+            size_bytes=c.size_bytes,
+            sha256=c.sha256,
+            n_views=c.n_views,
+            n_points=c.n_points,
+            n_priors=c.n_priors,
+            posture_hint=c.posture_hint,
+            simulation=c.simulation,
+        )
 
 
 class CaptureCreated(BaseModel):
@@ -152,39 +167,62 @@ class JobInfo(BaseModel):
     session_id: str
     kind: str = Field(examples=["registration"])
     state: JobStateName
-    stage: str | None = Field(None, description="current stage name, as reported by the job")
+    stage: str | None = Field(default=None, description="current stage name, as reported by the job")
     fraction: float = Field(ge=0, le=1, description="progress in [0, 1]")
-    error: str | None = Field(None, description="why it failed or was cancelled")
-    result: Any = Field(None, description="the job's JSON result once done (a registration: {registration_id, targets, quality})")
+    error: str | None = Field(default=None, description="why it failed or was cancelled")
+    result: Any = Field(
+        default=None,
+        description="the job's JSON result once done (a registration: {registration_id, targets, quality})",
+    )
     params: dict[str, Any] = {}
     created_at: float
     started_at: float | None = None
     finished_at: float | None = None
 
     @classmethod
-    def of(cls, j: JobRecord) -> "JobInfo":
-        return cls(job_id=j.id, session_id=j.session_id, kind=j.kind, state=j.state, stage=j.stage, fraction=j.fraction,
-                   error=j.error, result=j.result, params=dict(j.params), created_at=j.created_at,
-                   started_at=j.started_at, finished_at=j.finished_at)  # fmt: skip
+    def of(cls, j: JobRecord) -> JobInfo:
+        return cls(
+            job_id=j.id,
+            session_id=j.session_id,
+            kind=j.kind,
+            state=j.state,
+            stage=j.stage,
+            fraction=j.fraction,
+            error=j.error,
+            result=j.result,
+            params=dict(j.params),
+            created_at=j.created_at,
+            started_at=j.started_at,
+            finished_at=j.finished_at,
+        )
 
 
 class RegistrationRequest(BaseModel):
     """Options of a registration (all optional). Values mirror ``pipg register``."""
 
     # The combination refused below, in the schema too (so that clients and fuzzers know it).
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"not": {
-        "required": ["mode", "priors"],
-        "properties": {"mode": {"const": "rgb_only"}, "priors": {"const": "pointcloud"}},
-    }})  # fmt: skip
-    capture_id: str | None = Field(None, description="capture to register; default: the session's latest capture")
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "not": {
+                "required": ["mode", "priors"],
+                "properties": {"mode": {"const": "rgb_only"}, "priors": {"const": "pointcloud"}},
+            }
+        },
+    )
+    capture_id: str | None = Field(
+        default=None, description="capture to register; default: the session's latest capture"
+    )
     mode: Mode = Field(
-        "full", description="the paper's configurations: full pipeline, ICP without part matching, RGB priors only"
+        default="full",
+        description="the paper's configurations: full pipeline, ICP without part matching, RGB priors only",
     )
     priors: PriorsName = Field(
-        "auto", description="human-mesh priors: the capture's (auto when it has some) or placed from the point cloud"
+        default="auto",
+        description="human-mesh priors: the capture's (auto when it has some) or placed from the point cloud",
     )
     preset: Preset = Field(
-        "paper", description="which scan planes each posture offers (paper: the paper's pilot)"
+        default="paper", description="which scan planes each posture offers (paper: the paper's pilot)"
     )
 
     @model_validator(mode="after")
@@ -192,8 +230,10 @@ class RegistrationRequest(BaseModel):
         # The pipeline's own rule (pipeline.registration.pipeline.register_body): refused here, when it
         # is asked for, rather than as a job that fails a moment later.
         if self.mode == "rgb_only" and self.priors == "pointcloud":
-            raise ValueError("mode rgb_only fits the RGB mesh-recovery priors alone, so it cannot use priors "
-                             "'pointcloud'; use priors auto or capture, or mode full or icp_only")  # fmt: skip
+            raise ValueError(
+                "mode rgb_only fits the RGB mesh-recovery priors alone, so it cannot use priors "
+                "'pointcloud'; use priors auto or capture, or mode full or icp_only"
+            )
         return self
 
 
@@ -213,7 +253,7 @@ class QualityInfo(BaseModel):
     model_config = ConfigDict(extra="allow")
     ok: bool = Field(description="the check passed (true also when there was no check: see assessed)")
     assessed: bool = Field(description="false for a result written without a quality check (then ok is true)")
-    reasons: list[str] = Field([], description="why the check failed, one sentence each; empty when ok")
+    reasons: list[str] = Field(default=[], description="why the check failed, one sentence each; empty when ok")
 
 
 class RegistrationInfo(BaseModel):
@@ -225,9 +265,15 @@ class RegistrationInfo(BaseModel):
     quality: QualityInfo = Field(description="the registration's quality check; ok false: low-confidence")
 
     @classmethod
-    def of(cls, r: RegistrationRecord, quality: dict[str, Any]) -> "RegistrationInfo":
-        return cls(id=r.id, capture_id=r.capture_id, job_id=r.job_id, created_at=r.created_at, summary=dict(r.summary),
-                   quality=QualityInfo(**quality))  # fmt: skip
+    def of(cls, r: RegistrationRecord, quality: dict[str, Any]) -> RegistrationInfo:
+        return cls(
+            id=r.id,
+            capture_id=r.capture_id,
+            job_id=r.job_id,
+            created_at=r.created_at,
+            summary=dict(r.summary),
+            quality=QualityInfo(**quality),
+        )
 
 
 class VideoTrackInfo(BaseModel):
@@ -247,24 +293,24 @@ class PoseInfo(BaseModel):
 class HeadsetInfo(BaseModel):
     connected: bool = Field(description="a headset peer connection is established")
     connection_state: str | None = Field(
-        None,
+        default=None,
         description="new, connecting, connected, failed or closed; `lost`: the headset stopped answering the data "
         "channel's heartbeat and its link was closed (it must reconnect); null: no headset link",
     )
-    lost_at: float | None = Field(None, description="when the headset was declared lost (Unix s), while `lost`")
+    lost_at: float | None = Field(default=None, description="when the headset was declared lost (Unix s), while `lost`")
     data_channel_open: bool = False
-    tracks: list[str] = Field([], description="roles of the received video tracks, in m-line order")
-    camera_pose: PoseInfo | None = Field(None, description="latest camera_pose (T_world_camera)")
-    probe_pose: PoseInfo | None = Field(None, description="latest probe_pose (T_world_probe)")
-    client: str | None = Field(None, description="client name from the headset's hello")
-    experts: int = Field(0, description="expert viewers connected")
+    tracks: list[str] = Field(default=[], description="roles of the received video tracks, in m-line order")
+    camera_pose: PoseInfo | None = Field(default=None, description="latest camera_pose (T_world_camera)")
+    probe_pose: PoseInfo | None = Field(default=None, description="latest probe_pose (T_world_probe)")
+    client: str | None = Field(default=None, description="client name from the headset's hello")
+    experts: int = Field(default=0, description="expert viewers connected")
 
 
 class SessionInfo(BaseModel):
     id: str
     created_at: float
     label: str | None
-    role: Literal["headset", "expert"] = Field(description="the role of the token that made this request")
+    role: SessionRole = Field(description="the role of the token that made this request")
     captures: list[CaptureInfo]
     jobs: list[JobInfo]
     registrations: list[RegistrationInfo]
@@ -274,7 +320,7 @@ class SessionInfo(BaseModel):
 
 class SdpOffer(BaseModel):
     sdp: str = Field(description="the complete offer SDP, ICE gathering finished (non-trickle)")
-    type: str = Field("offer", examples=["offer"])
+    type: str = Field(default="offer", examples=["offer"])
 
 
 class SdpAnswer(BaseModel):
@@ -308,21 +354,36 @@ class ApprovalInfo(BaseModel):
     adjusted: bool = Field(description="the expert changed the proposed pose")
     decided_by: str = Field(description="the role that approved it")
     decided_at: float
-    acked_at: float | None = Field(None, description="when the headset acknowledged target_approved (null: not yet)")
+    acked_at: float | None = Field(
+        default=None, description="when the headset acknowledged target_approved (null: not yet)"
+    )
     active: bool = Field(description="false once withdrawn (rejected) or superseded (approved again)")
     withdrawn_at: float | None = None
-    superseded_by: str | None = Field(None, description="the approval that replaced this one")
-    withdrawal_acked_at: float | None = Field(None, description="when the headset acknowledged its target_withdrawn")
-    override: bool = Field(False, description="approved although the registration's quality check failed")
-    override_reason: str | None = Field(None, description="the expert's reason for the override")
+    superseded_by: str | None = Field(default=None, description="the approval that replaced this one")
+    withdrawal_acked_at: float | None = Field(
+        default=None, description="when the headset acknowledged its target_withdrawn"
+    )
+    override: bool = Field(default=False, description="approved although the registration's quality check failed")
+    override_reason: str | None = Field(default=None, description="the expert's reason for the override")
 
     @classmethod
-    def of(cls, a: ApprovalRecord) -> "ApprovalInfo":
-        return cls(approval_id=a.id, registration_id=a.registration_id, plane=a.plane, T_world_probe=a.T_world_probe,
-                   adjusted=a.adjusted, decided_by=a.decided_by, decided_at=a.decided_at, acked_at=a.acked_at,
-                   active=a.active, withdrawn_at=a.withdrawn_at, superseded_by=a.superseded_by,
-                   withdrawal_acked_at=a.withdrawal_acked_at, override=a.override,
-                   override_reason=a.override_reason)  # fmt: skip
+    def of(cls, a: ApprovalRecord) -> ApprovalInfo:
+        return cls(
+            approval_id=a.id,
+            registration_id=a.registration_id,
+            plane=a.plane,
+            T_world_probe=a.T_world_probe,
+            adjusted=a.adjusted,
+            decided_by=a.decided_by,
+            decided_at=a.decided_at,
+            acked_at=a.acked_at,
+            active=a.active,
+            withdrawn_at=a.withdrawn_at,
+            superseded_by=a.superseded_by,
+            withdrawal_acked_at=a.withdrawal_acked_at,
+            override=a.override,
+            override_reason=a.override_reason,
+        )
 
 
 class TargetInfo(BaseModel):
@@ -334,14 +395,16 @@ class TargetInfo(BaseModel):
 
     plane: str = Field(examples=["plax"])
     state: TargetStateName
-    T_world_probe: Matrix4 | None = Field(None, description="the proposed probe pose, 4x4 P→W")
-    position: list[float] | None = Field(None, description="proposed probe position in W, metres")
-    wxyz: list[float] | None = Field(None, description="proposed probe orientation, quaternion wxyz")
-    landmark: str | None = Field(None, description="the anatomical landmark the rule places the probe at")
-    rule: str | None = Field(None, description="the placement rule, in words")
-    on_surface: bool | None = Field(None, description="the pose lies on the fitted skin surface")
-    approval: ApprovalInfo | None = Field(None, description="the active approval (state approved): the pose sent to the headset")
-    reason: str | None = Field(None, description="the expert's reason, for a rejected target")
+    T_world_probe: Matrix4 | None = Field(default=None, description="the proposed probe pose, 4x4 P→W")
+    position: list[float] | None = Field(default=None, description="proposed probe position in W, metres")
+    wxyz: list[float] | None = Field(default=None, description="proposed probe orientation, quaternion wxyz")
+    landmark: str | None = Field(default=None, description="the anatomical landmark the rule places the probe at")
+    rule: str | None = Field(default=None, description="the placement rule, in words")
+    on_surface: bool | None = Field(default=None, description="the pose lies on the fitted skin surface")
+    approval: ApprovalInfo | None = Field(
+        default=None, description="the active approval (state approved): the pose sent to the headset"
+    )
+    reason: str | None = Field(default=None, description="the expert's reason, for a rejected target")
     updated_at: float
 
 
@@ -349,7 +412,9 @@ class TargetList(BaseModel):
     registration_id: str | None = Field(description="the registration the targets belong to (null: none yet)")
     capture_id: str | None = None
     created_at: float | None = None
-    quality: QualityInfo | None = Field(None, description="the registration's quality check (null: no registration)")
+    quality: QualityInfo | None = Field(
+        default=None, description="the registration's quality check (null: no registration)"
+    )
     targets: list[TargetInfo]
 
 
@@ -362,17 +427,19 @@ class ApproveRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     T_world_probe: Matrix4 | None = Field(
-        None,
+        default=None,
         description="adjusted probe pose, 4x4 P→W, rigid (proper rotation, last row 0 0 0 1); its position may be "
         "at most max_adjustment_m (default 5 cm) from the proposed one. Omit to approve the proposed pose.",
     )
-    registration_id: str | None = Field(None, description="default: the session's latest registration")
+    registration_id: str | None = Field(default=None, description="default: the session's latest registration")
     # Strict: "yes" or 1 is not a deliberate override.
-    override: StrictBool = Field(False, description="approve although the registration's quality check failed")
+    override: StrictBool = Field(default=False, description="approve although the registration's quality check failed")
     override_reason: str | None = Field(
-        None, min_length=1, max_length=MAX_OVERRIDE_REASON,
+        default=None,
+        min_length=1,
+        max_length=MAX_OVERRIDE_REASON,
         description="why the expert overrides the failed check (required with override; for the audit log)",
-    )  # fmt: skip
+    )
 
     @field_validator("T_world_probe")
     @classmethod
@@ -404,21 +471,27 @@ class ApproveRequest(BaseModel):
 
 class RejectRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    reason: str | None = Field(None, max_length=2000, description="why, for the audit log")
-    registration_id: str | None = Field(None, description="default: the session's latest registration")
+    reason: str | None = Field(default=None, max_length=2000, description="why, for the audit log")
+    registration_id: str | None = Field(default=None, description="default: the session's latest registration")
 
 
 class ApproveResult(BaseModel):
     created: bool = Field(description="false when this pose was already approved: nothing changed, nothing was sent")
     approval: ApprovalInfo
-    superseded: ApprovalInfo | None = Field(None, description="the approval this one replaced (withdrawn from the headset)")
-    sent: int = Field(description="data-channel messages sent now (0 while no headset is connected: it gets them on connecting)")
+    superseded: ApprovalInfo | None = Field(
+        default=None, description="the approval this one replaced (withdrawn from the headset)"
+    )
+    sent: int = Field(
+        description="data-channel messages sent now (0 while no headset is connected: it gets them on connecting)"
+    )
 
 
 class RejectResult(BaseModel):
     changed: bool = Field(description="false when the target was already rejected")
     target: TargetInfo
-    withdrawn: ApprovalInfo | None = Field(None, description="the approval this rejection withdrew from the headset")
+    withdrawn: ApprovalInfo | None = Field(
+        default=None, description="the approval this rejection withdrew from the headset"
+    )
     sent: int
 
 
@@ -428,9 +501,11 @@ class AuditEntry(BaseModel):
     id: int
     time: float
     actor: str = Field(description="role: operator, headset, expert, or system")
-    actor_name: str = Field(description="the person: a named token's name; the role for a session's own tokens, "
-                                        "the operator token and the system")  # fmt: skip
-    client: str | None = Field(None, description="the program the request declared (X-PIPG-Client), if any")
+    actor_name: str = Field(
+        description="the person: a named token's name; the role for a session's own tokens, "
+        "the operator token and the system"
+    )
+    client: str | None = Field(default=None, description="the program the request declared (X-PIPG-Client), if any")
     action: str = Field(
         examples=["approve"],
         description="session_created, capture_uploaded, registration_stored, approve, reject, approval_acked, "
@@ -444,9 +519,18 @@ class AuditEntry(BaseModel):
     )
 
     @classmethod
-    def of(cls, a: AuditRecord) -> "AuditEntry":
-        return cls(id=a.id, time=a.time, actor=a.actor, actor_name=a.actor_name, client=a.client, action=a.action,
-                   plane=a.plane, registration_id=a.registration_id, details=dict(a.details))  # fmt: skip
+    def of(cls, a: AuditRecord) -> AuditEntry:
+        return cls(
+            id=a.id,
+            time=a.time,
+            actor=a.actor,
+            actor_name=a.actor_name,
+            client=a.client,
+            action=a.action,
+            plane=a.plane,
+            registration_id=a.registration_id,
+            details=dict(a.details),
+        )
 
 
 class AuditLog(BaseModel):
@@ -476,8 +560,13 @@ class DeletedSessionInfo(BaseModel):
 
     @classmethod
     def of(cls, d: DeletedSessionRecord) -> DeletedSessionInfo:
-        return cls(id=d.id, label=d.label, created_at=d.created_at, deleted_at=d.deleted_at,
-                   deleted_by=PersonInfo(role=d.deleted_by.role, name=d.deleted_by.name, client=d.deleted_by.client))  # fmt: skip
+        return cls(
+            id=d.id,
+            label=d.label,
+            created_at=d.created_at,
+            deleted_at=d.deleted_at,
+            deleted_by=PersonInfo(role=d.deleted_by.role, name=d.deleted_by.name, client=d.deleted_by.client),
+        )
 
 
 class DeletedSessionList(BaseModel):

@@ -119,12 +119,12 @@ class Settings:
     def database_path(self) -> Path:
         return self.data_dir / "pipg.sqlite3"
 
-    def with_(self, **changes) -> "Settings":
+    def with_(self, **changes) -> Settings:
         """A copy with ``changes`` applied (dataclasses.replace, re-validated)."""
         return replace(self, **changes)
 
     @classmethod
-    def from_env(cls, data_dir: str | os.PathLike[str] | None = None, **overrides) -> "Settings":
+    def from_env(cls, data_dir: str | os.PathLike[str] | None = None, **overrides) -> Settings:
         """Settings from ``PIPG_*`` environment variables; explicit ``overrides`` win.
 
         Reads ``PIPG_DATA_DIR``, ``PIPG_MAX_UPLOAD_MB``, ``PIPG_MAX_JOBS``,

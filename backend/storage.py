@@ -21,6 +21,10 @@ re-entrant lock (``sqlite3`` connections must not be used concurrently). Every
 operation is short; nothing holds the lock across slow work.
 
 Times are Unix seconds (float). Rigid transforms are stored as JSON 4x4 nested lists.
+
+The records and their mapping from rows (by column name) live in :mod:`backend.records`, the
+approval state machine in :mod:`backend.approval_store`; :class:`Storage` holds the connection and
+the transactions they run in, and is what the rest of the service calls.
 """
 
 from __future__ import annotations
@@ -35,17 +39,36 @@ import sqlite3
 import string
 import threading
 import time
-import uuid
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from backend import approval_store
+from backend.approval_store import ApprovalRecord, ApproveOutcome, RejectOutcome
+from backend.records import (
+    Actor,
+    AuditRecord,
+    CaptureRecord,
+    DeletedSessionRecord,
+    JobRecord,
+    NamedTokenRecord,
+    RegistrationRecord,
+    SessionRecord,
+    TargetRecord,
+    insert_audit,
+    json_text,
+    new_id,
+    rigid_matrix,
+)
 from pipeline.atomic import replace_atomically
-from pipeline.geometry import check_rigid
-from pipeline.spec import JOB_STATES, TARGET_STATES, TERMINAL_JOB_STATES
+from pipeline.spec import (
+    ACTIVE_JOB_STATES,
+    DECIDERS,
+    JOB_STATES,
+    SESSION_ROLES,
+    TARGET_STATES,
+    SessionRole,
+)
 
 log = logging.getLogger(__name__)
 
@@ -55,9 +78,6 @@ log = logging.getLogger(__name__)
 #:    tombstones of deleted sessions (``deleted_sessions``).
 SCHEMA_VERSION = 4
 
-ROLES = ("headset", "expert")
-#: Who may decide an approval: a session's roles, or the operator (``approvals.decided_by``).
-DECIDERS = ("headset", "expert", "operator")
 INTERRUPTED_MESSAGE = "interrupted by a server restart"
 
 
@@ -75,7 +95,8 @@ def sql_in(values: Sequence[str]) -> str:
 
 
 # The closed sets' CHECK constraints are built from the spec's tuples ($job_states, ...), so that the
-# database refuses exactly what the code refuses.
+# database refuses exactly what the code refuses. ``approvals.decided_by`` is who decided: a session's
+# roles, or the operator.
 _SCHEMA = string.Template("""
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS sessions (
@@ -188,7 +209,10 @@ CREATE TABLE IF NOT EXISTS deleted_sessions (
     deleted_by_client TEXT
 );
 """).substitute(
-    job_states=sql_in(JOB_STATES), target_states=sql_in(TARGET_STATES), deciders=sql_in(DECIDERS), roles=sql_in(ROLES)
+    job_states=sql_in(JOB_STATES),
+    target_states=sql_in(TARGET_STATES),
+    deciders=sql_in(DECIDERS),
+    roles=sql_in(SESSION_ROLES),
 )
 
 
@@ -230,8 +254,10 @@ class StorageFull(StorageError):
     """The data directory's file system is full or over quota, so nothing was stored (HTTP 507)."""
 
     def __init__(self, what: str = "nothing was stored"):
-        super().__init__(f"the disk holding the PIPG data is full ({what}); free space, e.g. by deleting "
-                         "finished sessions, and try again")  # fmt: skip
+        super().__init__(
+            f"the disk holding the PIPG data is full ({what}); free space, e.g. by deleting "
+            "finished sessions, and try again"
+        )
 
 
 def is_disk_full(exc: BaseException) -> bool:
@@ -240,278 +266,6 @@ def is_disk_full(exc: BaseException) -> bool:
         return exc.errno in (errno.ENOSPC, errno.EDQUOT)
     # SQLite maps ENOSPC to SQLITE_FULL ("database or disk is full").
     return isinstance(exc, sqlite3.Error) and getattr(exc, "sqlite_errorcode", None) == sqlite3.SQLITE_FULL
-
-
-def new_id() -> str:
-    """A random 32-hex-digit identifier (UUID4): unguessable and collision-free in practice."""
-    return uuid.uuid4().hex
-
-
-def _dumps(value: Any) -> str:
-    return json.dumps(value, separators=(",", ":"), allow_nan=False)
-
-
-def _matrix(T: Any) -> list[list[float]]:
-    """(4,4) rigid transform as nested lists of floats (the stored and wire form).
-
-    Raises:
-        NotRigidError: (a ValueError) when ``T`` is not a rigid 4x4, before anything is written.
-    """
-    return check_rigid(T, "T_world_probe").tolist()
-
-
-# --------------------------------------------------------------------------- records
-
-
-@dataclass(frozen=True)
-class Actor:
-    """Who did something, as the audit log records it.
-
-    Attributes:
-        role: ``operator``, ``headset``, ``expert`` or ``system``.
-        name: The person: a named token's name; the role itself for a session's own tokens,
-            the operator token and the system (they name no one).
-        client: The program the request declared (``X-PIPG-Client``), or None. Kept apart from
-            ``name`` because the client chooses it: it says which program, never who.
-    """
-
-    role: str
-    name: str
-    client: str | None = None
-
-    @classmethod
-    def of(cls, who: str | Actor, client: str | None = None) -> Actor:
-        """``who`` as an Actor: a bare role goes by its role's name; ``client`` fills in a missing client."""
-        if isinstance(who, Actor):
-            return who if client is None or who.client is not None else replace(who, client=client)
-        return cls(who, who, client)
-
-
-@dataclass(frozen=True)
-class SessionRecord:
-    id: str
-    created_at: float
-    label: str | None
-
-
-@dataclass(frozen=True)
-class NamedTokenRecord:
-    """A token issued to a person for one session (the token itself is never stored, only its SHA-256)."""
-
-    id: str
-    session_id: str
-    role: str
-    name: str
-    created_at: float
-    issued_by: str
-
-
-@dataclass(frozen=True)
-class DeletedSessionRecord:
-    """The tombstone of a deleted session: its audit entries stay under its id (:meth:`Storage.list_audit`)."""
-
-    id: str
-    label: str | None
-    created_at: float
-    deleted_at: float
-    deleted_by: Actor
-
-
-@dataclass(frozen=True)
-class CaptureRecord:
-    """A stored capture upload; ``path`` is relative to the data directory."""
-
-    id: str
-    session_id: str
-    created_at: float
-    path: str
-    size_bytes: int
-    sha256: str
-    n_views: int
-    n_points: int
-    n_priors: int
-    posture_hint: str | None
-    simulation: bool
-
-
-@dataclass(frozen=True)
-class JobRecord:
-    """A job's persisted state; ``params`` and ``result`` are JSON values."""
-
-    id: str
-    session_id: str
-    kind: str
-    state: str
-    stage: str | None
-    fraction: float
-    error: str | None
-    params: Mapping[str, Any]
-    result: Any
-    created_at: float
-    started_at: float | None
-    finished_at: float | None
-    updated_at: float
-
-    @property
-    def terminal(self) -> bool:
-        return self.state in TERMINAL_JOB_STATES
-
-
-@dataclass(frozen=True)
-class RegistrationRecord:
-    """A stored registration result directory (``path`` relative to the data directory)."""
-
-    id: str
-    session_id: str
-    capture_id: str
-    job_id: str | None
-    created_at: float
-    path: str
-    summary: Mapping[str, Any]
-
-
-@dataclass(frozen=True)
-class TargetRecord:
-    """A proposed probe pose of one registration. ``T_world_probe``: (4,4) nested lists, P to W."""
-
-    registration_id: str
-    plane: str
-    T_world_probe: list[list[float]]
-    state: str
-    details: Mapping[str, Any]
-    updated_at: float
-
-
-@dataclass(frozen=True)
-class ApprovalRecord:
-    """An expert's approval of one plane's target, possibly with an adjusted pose.
-
-    An approval is *active* while neither ``withdrawn_at`` (the target was rejected
-    afterwards) nor ``superseded_by`` (the plane was approved again, with another pose
-    or from another registration of the session) is set. ``acked_at`` is when the
-    headset acknowledged its ``target_approved``; ``withdrawal_acked_at`` when it
-    acknowledged the ``target_withdrawn`` that ended it. ``override_reason`` is set when
-    the expert approved a target of a low-confidence registration (its quality check
-    failed) and said why.
-    """
-
-    id: str
-    session_id: str
-    registration_id: str
-    plane: str
-    T_world_probe: list[list[float]]
-    adjusted: bool
-    decided_by: str
-    decided_at: float
-    acked_at: float | None
-    withdrawn_at: float | None
-    superseded_by: str | None
-    withdrawal_acked_at: float | None = None
-    override_reason: str | None = None
-
-    @property
-    def active(self) -> bool:
-        return self.withdrawn_at is None and self.superseded_by is None
-
-    @property
-    def override(self) -> bool:
-        """Approved against a failed quality check (the headset is told so in ``target_approved``)."""
-        return self.override_reason is not None
-
-
-@dataclass(frozen=True)
-class AuditRecord:
-    id: int
-    time: float
-    session_id: str
-    actor: str
-    action: str
-    plane: str | None
-    registration_id: str | None
-    details: Mapping[str, Any]
-    actor_name: str
-    client: str | None
-
-
-@dataclass(frozen=True)
-class ApproveOutcome:
-    """What :meth:`Storage.approve_target` did.
-
-    Attributes:
-        approval: The active approval of the plane after the call.
-        created: False when the same pose was already approved (nothing changed).
-        superseded: The approval this one replaced (same plane, same session), whose
-            withdrawal the headset must be told before the new approval; None if none.
-    """
-
-    approval: "ApprovalRecord"
-    created: bool
-    superseded: "ApprovalRecord | None" = None
-
-
-@dataclass(frozen=True)
-class RejectOutcome:
-    """What :meth:`Storage.reject_target` did: ``changed`` is False for a repeated rejection;
-    ``withdrawn`` is the approval it withdrew (the headset must be told), if any."""
-
-    target: TargetRecord
-    changed: bool
-    withdrawn: ApprovalRecord | None
-
-
-def _session(r: sqlite3.Row) -> SessionRecord:
-    return SessionRecord(r["id"], r["created_at"], r["label"])
-
-
-def _capture(r: sqlite3.Row) -> CaptureRecord:
-    return CaptureRecord(
-        r["id"], r["session_id"], r["created_at"], r["path"], r["size_bytes"], r["sha256"],
-        r["n_views"], r["n_points"], r["n_priors"], r["posture_hint"], bool(r["simulation"]),
-    )  # fmt: skip
-
-
-def _job(r: sqlite3.Row) -> JobRecord:
-    return JobRecord(
-        r["id"], r["session_id"], r["kind"], r["state"], r["stage"], float(r["fraction"]), r["error"],
-        json.loads(r["params"]), None if r["result"] is None else json.loads(r["result"]),
-        r["created_at"], r["started_at"], r["finished_at"], r["updated_at"],
-    )  # fmt: skip
-
-
-def _registration(r: sqlite3.Row) -> RegistrationRecord:
-    return RegistrationRecord(
-        r["id"], r["session_id"], r["capture_id"], r["job_id"], r["created_at"], r["path"], json.loads(r["summary"])
-    )
-
-
-def _target(r: sqlite3.Row) -> TargetRecord:
-    return TargetRecord(
-        r["registration_id"], r["plane"], json.loads(r["T_world_probe"]), r["state"], json.loads(r["details"]), r["updated_at"]
-    )
-
-
-def _approval(r: sqlite3.Row) -> ApprovalRecord:
-    return ApprovalRecord(
-        r["id"], r["session_id"], r["registration_id"], r["plane"], json.loads(r["T_world_probe"]), bool(r["adjusted"]),
-        r["decided_by"], r["decided_at"], r["acked_at"], r["withdrawn_at"], r["superseded_by"], r["withdrawal_acked_at"],
-        r["override_reason"],
-    )  # fmt: skip
-
-
-def _audit(r: sqlite3.Row) -> AuditRecord:
-    return AuditRecord(
-        r["id"], r["time"], r["session_id"], r["actor"], r["action"], r["plane"], r["registration_id"],
-        json.loads(r["details"]), r["actor_name"] or r["actor"], r["client"],
-    )  # fmt: skip
-
-
-def _named_token(r: sqlite3.Row) -> NamedTokenRecord:
-    return NamedTokenRecord(r["id"], r["session_id"], r["role"], r["name"], r["created_at"], r["issued_by"])
-
-
-def _deleted_session(r: sqlite3.Row) -> DeletedSessionRecord:
-    return DeletedSessionRecord(r["id"], r["label"], r["created_at"], r["deleted_at"],
-                                Actor(r["deleted_by_role"], r["deleted_by_name"], r["deleted_by_client"]))  # fmt: skip
 
 
 def fsync_file(path: Path) -> None:
@@ -626,8 +380,12 @@ class Storage:
             return True
         except OSError as e:
             partial.unlink(missing_ok=True)
-            log.warning("cannot set %d bytes aside in %s (%s): on a full disk, deleting a session may fail",
-                        self.disk_reserve_bytes, self.reserve_path, e.strerror or e)  # fmt: skip
+            log.warning(
+                "cannot set %d bytes aside in %s (%s): on a full disk, deleting a session may fail",
+                self.disk_reserve_bytes,
+                self.reserve_path,
+                e.strerror or e,
+            )
             return False
 
     def _release_reserve(self) -> None:
@@ -674,22 +432,17 @@ class Storage:
                 os.replace(dest, staged)
             raise
 
-    def _query(self, sql: str, args: Sequence[Any] = ()) -> list[sqlite3.Row]:
+    @contextlib.contextmanager
+    def _reading(self) -> Iterator[sqlite3.Connection]:
+        """The connection, held under the lock, for reads outside a write transaction."""
         with self._lock:
             if self._closed:
                 raise StorageError("the store is closed")
-            return self._db.execute(sql, args).fetchall()
+            yield self._db
 
-    def _audit_in(self, db: sqlite3.Connection, session_id: str, actor: str | Actor, action: str, *,
-                  plane: str | None = None, registration_id: str | None = None,
-                  details: Mapping[str, Any] | None = None, now: float | None = None) -> None:  # fmt: skip
-        who = Actor.of(actor)
-        db.execute(
-            "INSERT INTO audit (time, session_id, actor, actor_name, client, action, plane, registration_id, details) "
-            "VALUES (?,?,?,?,?,?,?,?,?)",
-            (now or time.time(), session_id, who.role, who.name, who.client, action, plane, registration_id,
-             _dumps(dict(details or {}))),
-        )  # fmt: skip
+    def _query(self, sql: str, args: Sequence[Any] = ()) -> list[sqlite3.Row]:
+        with self._reading() as db:
+            return db.execute(sql, args).fetchall()
 
     # ------------------------------------------------------------------ start-up
 
@@ -719,51 +472,60 @@ class Storage:
         now = time.time()
         with self._tx() as db:
             cur = db.execute(
-                "UPDATE jobs SET state='failed', error=?, finished_at=?, updated_at=? WHERE state IN ('queued','running')",
-                (INTERRUPTED_MESSAGE, now, now),
+                "UPDATE jobs SET state=?, error=?, finished_at=?, updated_at=? "
+                f"WHERE state IN {sql_in(ACTIVE_JOB_STATES)}",
+                ("failed", INTERRUPTED_MESSAGE, now, now),
             )
             return cur.rowcount
 
     # ------------------------------------------------------------------ sessions
 
-    def create_session(self, headset_token_sha256: str, expert_token_sha256: str, label: str | None = None, *,
-                       created_by: str | Actor = "operator") -> SessionRecord:  # fmt: skip
+    def create_session(
+        self,
+        headset_token_sha256: str,
+        expert_token_sha256: str,
+        label: str | None = None,
+        *,
+        created_by: str | Actor = "operator",
+    ) -> SessionRecord:
         """Insert a session with the SHA-256 hex digests of its two tokens (never the tokens)."""
         rec = SessionRecord(new_id(), time.time(), label)
         with self._tx() as db:
             db.execute(
-                "INSERT INTO sessions (id, created_at, label, headset_token_sha256, expert_token_sha256) VALUES (?,?,?,?,?)",
+                "INSERT INTO sessions (id, created_at, label, headset_token_sha256, expert_token_sha256) "
+                "VALUES (?,?,?,?,?)",
                 (rec.id, rec.created_at, label, headset_token_sha256, expert_token_sha256),
             )
-            self._audit_in(db, rec.id, created_by, "session_created", now=rec.created_at)
+            insert_audit(db, rec.id, created_by, "session_created", now=rec.created_at)
         return rec
 
     def get_session(self, session_id: str) -> SessionRecord | None:
         rows = self._query("SELECT * FROM sessions WHERE id=?", (session_id,))
-        return _session(rows[0]) if rows else None
+        return SessionRecord.from_row(rows[0]) if rows else None
 
     def list_sessions(self) -> list[SessionRecord]:
-        return [_session(r) for r in self._query("SELECT * FROM sessions ORDER BY created_at")]
+        return [SessionRecord.from_row(r) for r in self._query("SELECT * FROM sessions ORDER BY created_at")]
 
     def session_token_hashes(self, session_id: str) -> dict[str, str] | None:
         """``{"headset": sha256hex, "expert": sha256hex}`` of a session, or None if it does not exist."""
         rows = self._query("SELECT headset_token_sha256, expert_token_sha256 FROM sessions WHERE id=?", (session_id,))
         if not rows:
             return None
-        return {"headset": rows[0][0], "expert": rows[0][1]}
+        return {role: rows[0][f"{role}_token_sha256"] for role in SESSION_ROLES}
 
     def find_token(self, token_sha256: str) -> tuple[str, str] | None:
         """``(session_id, role)`` owning a token digest (a session's own or a named one), or None."""
         rows = self._query(
-            "SELECT id, CASE WHEN headset_token_sha256=? THEN 'headset' ELSE 'expert' END FROM sessions "
-            "WHERE headset_token_sha256=? OR expert_token_sha256=? "
+            "SELECT id AS session_id, CASE WHEN headset_token_sha256=? THEN 'headset' ELSE 'expert' END AS role "
+            "FROM sessions WHERE headset_token_sha256=? OR expert_token_sha256=? "
             "UNION ALL SELECT session_id, role FROM tokens WHERE token_sha256=?",
             (token_sha256, token_sha256, token_sha256, token_sha256),
         )
-        return (rows[0][0], rows[0][1]) if rows else None
+        return (rows[0]["session_id"], rows[0]["role"]) if rows else None
 
-    def issue_token(self, session_id: str, token_sha256: str, role: str, name: str,
-                    issued_by: str | Actor) -> NamedTokenRecord:  # fmt: skip
+    def issue_token(
+        self, session_id: str, token_sha256: str, role: SessionRole, name: str, issued_by: str | Actor
+    ) -> NamedTokenRecord:
         """Store a token issued to the person ``name`` (by its SHA-256 digest) and audit the issue.
 
         The caller validates ``name``; ``role`` must be a session role.
@@ -772,26 +534,38 @@ class Storage:
             KeyError: no such session.
             ValueError: ``role`` is not ``headset`` or ``expert``.
         """
-        if role not in ROLES:
-            raise ValueError(f"a token's role is one of {', '.join(ROLES)}, not {role!r}")
+        if role not in SESSION_ROLES:
+            raise ValueError(f"a token's role is one of {', '.join(SESSION_ROLES)}, not {role!r}")
         issuer = Actor.of(issued_by)
         rec = NamedTokenRecord(new_id(), session_id, role, name, time.time(), issuer.name)
         with self._tx() as db:
             if db.execute("SELECT 1 FROM sessions WHERE id=?", (session_id,)).fetchone() is None:
                 raise KeyError(f"no session {session_id}")
-            db.execute("INSERT INTO tokens VALUES (?,?,?,?,?,?,?)",
-                       (rec.id, session_id, token_sha256, role, name, rec.created_at, issuer.name))  # fmt: skip
-            self._audit_in(db, session_id, issuer, "token_issued", now=rec.created_at,
-                           details={"token_id": rec.id, "name": name, "role": role})  # fmt: skip
+            db.execute(
+                "INSERT INTO tokens (id, session_id, token_sha256, role, name, created_at, issued_by) "
+                "VALUES (?,?,?,?,?,?,?)",
+                (rec.id, session_id, token_sha256, role, name, rec.created_at, issuer.name),
+            )
+            insert_audit(
+                db,
+                session_id,
+                issuer,
+                "token_issued",
+                now=rec.created_at,
+                details={"token_id": rec.id, "name": name, "role": role},
+            )
         return rec
 
     def find_named_token(self, token_sha256: str) -> NamedTokenRecord | None:
         """The named token with this digest, or None (a session's own token is not a named one)."""
         rows = self._query("SELECT * FROM tokens WHERE token_sha256=?", (token_sha256,))
-        return _named_token(rows[0]) if rows else None
+        return NamedTokenRecord.from_row(rows[0]) if rows else None
 
     def list_named_tokens(self, session_id: str) -> list[NamedTokenRecord]:
-        return [_named_token(r) for r in self._query("SELECT * FROM tokens WHERE session_id=? ORDER BY created_at", (session_id,))]
+        return [
+            NamedTokenRecord.from_row(r)
+            for r in self._query("SELECT * FROM tokens WHERE session_id=? ORDER BY created_at", (session_id,))
+        ]
 
     def delete_session(self, session_id: str, actor: str | Actor) -> bool:
         """Delete a session's rows and files, keeping its tombstone and audit entries.
@@ -814,15 +588,28 @@ class Storage:
                     if row is None:
                         return False
                     db.execute("DELETE FROM sessions WHERE id=?", (session_id,))
-                    db.execute("INSERT INTO deleted_sessions VALUES (?,?,?,?,?,?,?)",
-                               (session_id, row["label"], row["created_at"], now, who.role, who.name, who.client))  # fmt: skip
-                    self._audit_in(db, session_id, who, "session_deleted", now=now,
-                                   details={"label": row["label"], "created_at": row["created_at"]})  # fmt: skip
+                    db.execute(
+                        "INSERT INTO deleted_sessions (id, label, created_at, deleted_at, deleted_by_role, "
+                        "deleted_by_name, deleted_by_client) VALUES (?,?,?,?,?,?,?)",
+                        (session_id, row["label"], row["created_at"], now, who.role, who.name, who.client),
+                    )
+                    insert_audit(
+                        db,
+                        session_id,
+                        who,
+                        "session_deleted",
+                        now=now,
+                        details={"label": row["label"], "created_at": row["created_at"]},
+                    )
                 break
             except StorageFull:
-                log.warning("deleting session %s: the disk is full (attempt %d of %d)", session_id, attempt + 1, len(steps))
+                log.warning(
+                    "deleting session %s: the disk is full (attempt %d of %d)", session_id, attempt + 1, len(steps)
+                )
                 if attempt == len(steps) - 1:
-                    raise StorageFull("the session's files are deleted but its record is not; delete it again") from None
+                    raise StorageFull(
+                        "the session's files are deleted but its record is not; delete it again"
+                    ) from None
         self._remove_session_files(session_id)
         self.reserve_space()
         return True
@@ -837,8 +624,18 @@ class Storage:
 
     # ------------------------------------------------------------------ captures
 
-    def store_capture(self, session_id: str, staged: Path, *, sha256: str, n_views: int, n_points: int,
-                      n_priors: int, posture_hint: str | None, simulation: bool) -> CaptureRecord:  # fmt: skip
+    def store_capture(
+        self,
+        session_id: str,
+        staged: Path,
+        *,
+        sha256: str,
+        n_views: int,
+        n_points: int,
+        n_priors: int,
+        posture_hint: str | None,
+        simulation: bool,
+    ) -> CaptureRecord:
         """Move a validated, staged capture .zip into the session and insert its row, atomically.
 
         ``staged`` must lie under :attr:`tmp_dir`. On any failure the row is not inserted
@@ -847,23 +644,49 @@ class Storage:
         cid = new_id()
         dest = self.session_dir(session_id) / "captures" / f"{cid}.zip"
         rel = dest.relative_to(self.data_dir).as_posix()
-        rec = CaptureRecord(cid, session_id, time.time(), rel, staged.stat().st_size, sha256,
-                            n_views, n_points, n_priors, posture_hint, simulation)  # fmt: skip
+        rec = CaptureRecord(
+            cid,
+            session_id,
+            time.time(),
+            rel,
+            staged.stat().st_size,
+            sha256,
+            n_views,
+            n_points,
+            n_priors,
+            posture_hint,
+            simulation,
+        )
         with self._publishing(staged, dest) as db:
             db.execute(
-                "INSERT INTO captures VALUES (?,?,?,?,?,?,?,?,?,?,?)",
-                (rec.id, session_id, rec.created_at, rel, rec.size_bytes, sha256, n_views, n_points, n_priors,
-                 posture_hint, int(simulation)),
-            )  # fmt: skip
-            self._audit_in(db, session_id, "headset", "capture_uploaded", details={"capture_id": cid}, now=rec.created_at)
+                "INSERT INTO captures (id, session_id, created_at, path, size_bytes, sha256, n_views, n_points, "
+                "n_priors, posture_hint, simulation) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
+                (
+                    rec.id,
+                    session_id,
+                    rec.created_at,
+                    rel,
+                    rec.size_bytes,
+                    sha256,
+                    n_views,
+                    n_points,
+                    n_priors,
+                    posture_hint,
+                    int(simulation),
+                ),
+            )
+            insert_audit(db, session_id, "headset", "capture_uploaded", details={"capture_id": cid}, now=rec.created_at)
         return rec
 
     def get_capture(self, capture_id: str) -> CaptureRecord | None:
         rows = self._query("SELECT * FROM captures WHERE id=?", (capture_id,))
-        return _capture(rows[0]) if rows else None
+        return CaptureRecord.from_row(rows[0]) if rows else None
 
     def list_captures(self, session_id: str) -> list[CaptureRecord]:
-        return [_capture(r) for r in self._query("SELECT * FROM captures WHERE session_id=? ORDER BY created_at", (session_id,))]
+        return [
+            CaptureRecord.from_row(r)
+            for r in self._query("SELECT * FROM captures WHERE session_id=? ORDER BY created_at", (session_id,))
+        ]
 
     # ------------------------------------------------------------------ jobs
 
@@ -873,11 +696,10 @@ class Storage:
         with self._tx() as db:
             db.execute(
                 "INSERT INTO jobs (id, session_id, kind, state, params, created_at, updated_at) VALUES (?,?,?,?,?,?,?)",
-                (jid, session_id, kind, "queued", _dumps(dict(params or {})), now, now),
+                (jid, session_id, kind, "queued", json_text(dict(params or {})), now, now),
             )
-        job = self.get_job(jid)
-        assert job is not None
-        return job
+            # Read back in the same transaction: a session deleted meanwhile cannot take the row away.
+            return JobRecord.from_row(db.execute("SELECT * FROM jobs WHERE id=?", (jid,)).fetchone())
 
     def update_job(self, job_id: str, **fields: Any) -> bool:
         """Set job columns (state, stage, fraction, error, result, started_at, finished_at).
@@ -892,7 +714,7 @@ class Storage:
         if "state" in fields and fields["state"] not in JOB_STATES:
             raise ValueError(f"unknown job state {fields['state']!r}")
         if "result" in fields:
-            fields["result"] = _dumps(fields["result"])
+            fields["result"] = json_text(fields["result"])
         fields["updated_at"] = time.time()
         cols = ", ".join(f"{k}=?" for k in fields)
         with self._tx() as db:
@@ -901,16 +723,28 @@ class Storage:
 
     def get_job(self, job_id: str) -> JobRecord | None:
         rows = self._query("SELECT * FROM jobs WHERE id=?", (job_id,))
-        return _job(rows[0]) if rows else None
+        return JobRecord.from_row(rows[0]) if rows else None
 
     def list_jobs(self, session_id: str) -> list[JobRecord]:
-        return [_job(r) for r in self._query("SELECT * FROM jobs WHERE session_id=? ORDER BY created_at", (session_id,))]
+        return [
+            JobRecord.from_row(r)
+            for r in self._query("SELECT * FROM jobs WHERE session_id=? ORDER BY created_at", (session_id,))
+        ]
 
     # ------------------------------------------------------------------ registrations and targets
 
-    def store_registration(self, session_id: str, capture_id: str, job_id: str | None, staged_dir: Path,
-                           summary: Mapping[str, Any], targets: Sequence[Mapping[str, Any]], *,
-                           requested_by: str | Actor | None = None, client: str | None = None) -> RegistrationRecord:  # fmt: skip
+    def store_registration(
+        self,
+        session_id: str,
+        capture_id: str,
+        job_id: str | None,
+        staged_dir: Path,
+        summary: Mapping[str, Any],
+        targets: Sequence[Mapping[str, Any]],
+        *,
+        requested_by: str | Actor | None = None,
+        client: str | None = None,
+    ) -> RegistrationRecord:
         """Move a staged result directory into the session and insert the registration and
         its proposed targets in one transaction.
 
@@ -930,126 +764,96 @@ class Storage:
         rows = []
         for t in targets:
             details = {k: v for k, v in t.items() if k not in ("plane", "T_world_probe")}
-            rows.append((rid, str(t["plane"]), _dumps(_matrix(t["T_world_probe"])), "proposed", _dumps(details), now))
+            rows.append(
+                (rid, str(t["plane"]), json_text(rigid_matrix(t["T_world_probe"])), "proposed", json_text(details), now)
+            )
         with self._publishing(staged_dir, dest) as db:
             db.execute(
-                "INSERT INTO registrations VALUES (?,?,?,?,?,?,?)",
-                (rid, session_id, capture_id, job_id, now, rel, _dumps(dict(summary))),
+                "INSERT INTO registrations (id, session_id, capture_id, job_id, created_at, path, summary) "
+                "VALUES (?,?,?,?,?,?,?)",
+                (rid, session_id, capture_id, job_id, now, rel, json_text(dict(summary))),
             )
-            db.executemany("INSERT INTO targets VALUES (?,?,?,?,?,?)", rows)
-            self._audit_in(db, session_id, "system", "registration_stored", registration_id=rid,
-                           details={"capture_id": capture_id, "job_id": job_id, "targets": len(rows),
-                                    "requested_by": requester.role if requester else None,
-                                    "requested_by_name": requester.name if requester else None,
-                                    "client": requester.client if requester else client}, now=now)  # fmt: skip
-        rec = self.get_registration(rid)
-        assert rec is not None
-        return rec
+            db.executemany(
+                "INSERT INTO targets (registration_id, plane, T_world_probe, state, details, updated_at) "
+                "VALUES (?,?,?,?,?,?)",
+                rows,
+            )
+            insert_audit(
+                db,
+                session_id,
+                "system",
+                "registration_stored",
+                registration_id=rid,
+                details={
+                    "capture_id": capture_id,
+                    "job_id": job_id,
+                    "targets": len(rows),
+                    "requested_by": requester.role if requester else None,
+                    "requested_by_name": requester.name if requester else None,
+                    "client": requester.client if requester else client,
+                },
+                now=now,
+            )
+            return RegistrationRecord.from_row(db.execute("SELECT * FROM registrations WHERE id=?", (rid,)).fetchone())
 
     def get_registration(self, registration_id: str) -> RegistrationRecord | None:
         rows = self._query("SELECT * FROM registrations WHERE id=?", (registration_id,))
-        return _registration(rows[0]) if rows else None
+        return RegistrationRecord.from_row(rows[0]) if rows else None
 
     def list_registrations(self, session_id: str) -> list[RegistrationRecord]:
         return [
-            _registration(r)
+            RegistrationRecord.from_row(r)
             for r in self._query("SELECT * FROM registrations WHERE session_id=? ORDER BY created_at", (session_id,))
         ]
 
     def list_targets(self, registration_id: str) -> list[TargetRecord]:
-        return [_target(r) for r in self._query("SELECT * FROM targets WHERE registration_id=? ORDER BY rowid", (registration_id,))]
+        return [
+            TargetRecord.from_row(r)
+            for r in self._query("SELECT * FROM targets WHERE registration_id=? ORDER BY rowid", (registration_id,))
+        ]
 
     def get_target(self, registration_id: str, plane: str) -> TargetRecord | None:
         rows = self._query("SELECT * FROM targets WHERE registration_id=? AND plane=?", (registration_id, plane))
-        return _target(rows[0]) if rows else None
+        return TargetRecord.from_row(rows[0]) if rows else None
 
-    # ------------------------------------------------------------------ approvals
+    # ------------------------------------------------------------------ approvals (backend.approval_store)
 
-    @staticmethod
-    def _target_row_in(db: sqlite3.Connection, registration_id: str, plane: str) -> tuple[sqlite3.Row, str]:
-        """A plane's target row and its registration's session id; KeyError when there is none."""
-        t = db.execute("SELECT * FROM targets WHERE registration_id=? AND plane=?", (registration_id, plane)).fetchone()
-        if t is None:
-            raise KeyError(f"registration {registration_id} has no target for plane {plane!r}")
-        session_id = db.execute("SELECT session_id FROM registrations WHERE id=?", (registration_id,)).fetchone()[0]
-        return t, session_id
-
-    def _active_approval_in(self, db: sqlite3.Connection, session_id: str, plane: str) -> ApprovalRecord | None:
-        """The session's active approval of ``plane`` (whichever registration it belongs to)."""
-        r = db.execute(
-            "SELECT * FROM approvals WHERE session_id=? AND plane=? AND withdrawn_at IS NULL AND superseded_by IS NULL",
-            (session_id, plane),
-        ).fetchone()
-        return _approval(r) if r else None
-
-    def approve_target(self, registration_id: str, plane: str, actor: str | Actor, T_world_probe: Any | None = None,
-                       client: str | None = None, *, override_reason: str | None = None,
-                       quality_reasons: Sequence[str] = ()) -> ApproveOutcome:  # fmt: skip
-        """Approve a plane's target, idempotently, and audit it.
-
-        A session has at most one active approval per plane, so that the headset never
-        shows two poses for one plane: a new approval supersedes the plane's active one,
-        whether it belongs to this registration (another pose) or to an earlier
-        registration of the session (whose target goes back to ``proposed``).
+    def approve_target(
+        self,
+        registration_id: str,
+        plane: str,
+        actor: str | Actor,
+        T_world_probe: Any | None = None,
+        client: str | None = None,
+        *,
+        override_reason: str | None = None,
+        quality_reasons: Sequence[str] = (),
+    ) -> ApproveOutcome:
+        """Approve a plane's target, idempotently, and audit it (:func:`backend.approval_store.approve`).
 
         Args:
             actor: Who decides: the person (:class:`Actor`) or a bare role.
-            T_world_probe: Optional adjusted (4,4) pose; None approves the proposed pose.
-                The caller validates that it is rigid.
             client: The deciding program (``X-PIPG-Client``) where ``actor`` does not say, recorded in
                 the audit entry.
-            override_reason: The expert's reason for approving although the registration's
-                quality check failed (the caller decides that an override is needed); stored
-                with the approval and audited with ``quality_reasons``, the failed checks.
-
-        Returns:
-            The outcome: approving again with the same pose returns the active approval
-            with ``created=False`` (no new row, no new audit entry).
+            T_world_probe, override_reason, quality_reasons: As for :func:`~backend.approval_store.approve`.
 
         Raises:
             KeyError: no such registration or plane.
         """
-        who = Actor.of(actor, client)
-        now = time.time()
         with self._tx() as db:
-            t, session_id = self._target_row_in(db, registration_id, plane)
-            target = _target(t)
-            pose = _matrix(target.T_world_probe if T_world_probe is None else T_world_probe)
-            adjusted = not np.allclose(pose, target.T_world_probe, rtol=0, atol=1e-9)
-            active = self._active_approval_in(db, session_id, plane)
-            if (active is not None and active.registration_id == registration_id
-                    and np.allclose(active.T_world_probe, pose, rtol=0, atol=1e-9)):  # fmt: skip
-                return ApproveOutcome(active, False, None)
-            aid = new_id()
-            db.execute(
-                "INSERT INTO approvals (id, session_id, registration_id, plane, T_world_probe, adjusted, decided_by, "
-                "decided_at, override_reason) VALUES (?,?,?,?,?,?,?,?,?)",
-                (aid, session_id, registration_id, plane, _dumps(pose), int(adjusted), who.role, now, override_reason),
+            return approval_store.approve(
+                db,
+                registration_id,
+                plane,
+                Actor.of(actor, client),
+                T_world_probe,
+                override_reason=override_reason,
+                quality_reasons=quality_reasons,
             )
-            if active is not None:
-                db.execute("UPDATE approvals SET superseded_by=? WHERE id=?", (aid, active.id))
-                if active.registration_id != registration_id:
-                    db.execute("UPDATE targets SET state='proposed', updated_at=? WHERE registration_id=? AND plane=?",
-                               (now, active.registration_id, plane))  # fmt: skip
-            db.execute("UPDATE targets SET state='approved', updated_at=? WHERE registration_id=? AND plane=?",
-                       (now, registration_id, plane))  # fmt: skip
-            self._audit_in(db, session_id, who, "approve", plane=plane, registration_id=registration_id,
-                           details={"approval_id": aid, "adjusted": adjusted, "T_world_probe": pose,
-                                    "proposed_T_world_probe": target.T_world_probe,
-                                    "supersedes": active.id if active else None,
-                                    "supersedes_registration_id": active.registration_id if active else None,
-                                    "client": who.client, "override": override_reason is not None,
-                                    **({"override_reason": override_reason, "quality_reasons": list(quality_reasons)}
-                                       if override_reason is not None else {})},
-                           now=now)  # fmt: skip
-            approval = _approval(db.execute("SELECT * FROM approvals WHERE id=?", (aid,)).fetchone())
-            superseded = None
-            if active is not None:
-                superseded = _approval(db.execute("SELECT * FROM approvals WHERE id=?", (active.id,)).fetchone())
-            return ApproveOutcome(approval, True, superseded)
 
-    def reject_target(self, registration_id: str, plane: str, actor: str | Actor, reason: str | None = None,
-                      client: str | None = None) -> RejectOutcome:  # fmt: skip
+    def reject_target(
+        self, registration_id: str, plane: str, actor: str | Actor, reason: str | None = None, client: str | None = None
+    ) -> RejectOutcome:
         """Reject a plane's target, withdrawing its active approval if there is one; idempotent and audited.
 
         ``actor`` and ``client`` are as for :meth:`approve_target`.
@@ -1057,89 +861,66 @@ class Storage:
         Raises:
             KeyError: no such registration or plane.
         """
-        who = Actor.of(actor, client)
-        now = time.time()
         with self._tx() as db:
-            t, session_id = self._target_row_in(db, registration_id, plane)
-            if t["state"] == "rejected":
-                return RejectOutcome(_target(t), False, None)
-            active = self._active_approval_in(db, session_id, plane)
-            if active is not None and active.registration_id != registration_id:
-                active = None  # the plane's pose on the headset comes from another registration: it stays
-            if active is not None:
-                db.execute("UPDATE approvals SET withdrawn_at=? WHERE id=?", (now, active.id))
-            db.execute("UPDATE targets SET state='rejected', updated_at=? WHERE registration_id=? AND plane=?",
-                       (now, registration_id, plane))  # fmt: skip
-            self._audit_in(db, session_id, who, "reject", plane=plane, registration_id=registration_id,
-                           details={"reason": reason, "T_world_probe": json.loads(t["T_world_probe"]),
-                                    "withdrawn_approval_id": active.id if active else None, "client": who.client},
-                           now=now)  # fmt: skip
-            target = _target(db.execute("SELECT * FROM targets WHERE registration_id=? AND plane=?",
-                                        (registration_id, plane)).fetchone())  # fmt: skip
-            withdrawn = None
-            if active is not None:
-                withdrawn = _approval(db.execute("SELECT * FROM approvals WHERE id=?", (active.id,)).fetchone())
-            return RejectOutcome(target, True, withdrawn)
+            return approval_store.reject(db, registration_id, plane, Actor.of(actor, client), reason)
 
     def mark_approval_acked(self, approval_id: str, at: float | None = None) -> bool:
         """Record the headset's acknowledgement of an approval (first ack wins); audited."""
-        return self._mark_acked(approval_id, "acked_at", "approval_acked", at)
+        with self._tx() as db:
+            return approval_store.mark_acked(db, approval_id, "approval", at)
 
     def mark_withdrawal_acked(self, approval_id: str, at: float | None = None) -> bool:
         """Record the headset's acknowledgement of an approval's withdrawal (first ack wins); audited."""
-        return self._mark_acked(approval_id, "withdrawal_acked_at", "withdrawal_acked", at)
-
-    def _mark_acked(self, approval_id: str, column: str, action: str, at: float | None) -> bool:
-        now = at or time.time()
         with self._tx() as db:
-            r = db.execute("SELECT * FROM approvals WHERE id=?", (approval_id,)).fetchone()
-            if r is None or r[column] is not None:
-                return False
-            db.execute(f"UPDATE approvals SET {column}=? WHERE id=?", (now, approval_id))
-            self._audit_in(db, r["session_id"], "headset", action, plane=r["plane"],
-                           registration_id=r["registration_id"], details={"approval_id": approval_id}, now=now)  # fmt: skip
-            return True
+            return approval_store.mark_acked(db, approval_id, "withdrawal", at)
 
     def pending_withdrawals(self, session_id: str) -> list[ApprovalRecord]:
         """Ended approvals whose withdrawal the headset has not acknowledged, oldest first."""
-        rows = self._query(
-            "SELECT * FROM approvals WHERE session_id=? AND (withdrawn_at IS NOT NULL OR superseded_by IS NOT NULL) "
-            "AND withdrawal_acked_at IS NULL ORDER BY decided_at",
-            (session_id,),
-        )
-        return [_approval(r) for r in rows]
+        with self._reading() as db:
+            return approval_store.pending_withdrawals(db, session_id)
 
     def get_approval(self, approval_id: str) -> ApprovalRecord | None:
-        rows = self._query("SELECT * FROM approvals WHERE id=?", (approval_id,))
-        return _approval(rows[0]) if rows else None
+        with self._reading() as db:
+            return approval_store.get(db, approval_id)
 
     def list_approvals(self, session_id: str, *, active_only: bool = False) -> list[ApprovalRecord]:
-        sql = "SELECT * FROM approvals WHERE session_id=?"
-        if active_only:
-            sql += " AND withdrawn_at IS NULL AND superseded_by IS NULL"
-        return [_approval(r) for r in self._query(sql + " ORDER BY decided_at", (session_id,))]
+        with self._reading() as db:
+            return approval_store.of_session(db, session_id, active_only=active_only)
 
     # ------------------------------------------------------------------ audit
 
-    def audit(self, session_id: str, actor: str | Actor, action: str, *, plane: str | None = None,
-              registration_id: str | None = None, details: Mapping[str, Any] | None = None) -> None:  # fmt: skip
+    def audit(
+        self,
+        session_id: str,
+        actor: str | Actor,
+        action: str,
+        *,
+        plane: str | None = None,
+        registration_id: str | None = None,
+        details: Mapping[str, Any] | None = None,
+    ) -> None:
         """Append an audit entry on its own (decisions made here audit themselves)."""
         with self._tx() as db:
-            self._audit_in(db, session_id, actor, action, plane=plane, registration_id=registration_id, details=details)
+            insert_audit(db, session_id, actor, action, plane=plane, registration_id=registration_id, details=details)
 
     def list_audit(self, session_id: str) -> list[AuditRecord]:
-        return [_audit(r) for r in self._query("SELECT * FROM audit WHERE session_id=? ORDER BY id", (session_id,))]
+        return [
+            AuditRecord.from_row(r)
+            for r in self._query("SELECT * FROM audit WHERE session_id=? ORDER BY id", (session_id,))
+        ]
 
     # ------------------------------------------------------------------ retention
 
     def get_deleted_session(self, session_id: str) -> DeletedSessionRecord | None:
         """A deleted session's tombstone (its audit: :meth:`list_audit`), or None."""
         rows = self._query("SELECT * FROM deleted_sessions WHERE id=?", (session_id,))
-        return _deleted_session(rows[0]) if rows else None
+        return DeletedSessionRecord.from_row(rows[0]) if rows else None
 
     def list_deleted_sessions(self) -> list[DeletedSessionRecord]:
         """Every tombstone, in the order the sessions were deleted."""
-        return [_deleted_session(r) for r in self._query("SELECT * FROM deleted_sessions ORDER BY deleted_at")]
+        return [
+            DeletedSessionRecord.from_row(r) for r in self._query("SELECT * FROM deleted_sessions ORDER BY deleted_at")
+        ]
 
 
 def _remove(p: Path) -> None:

@@ -60,8 +60,9 @@ class BackendClient:
         client_name: The ``X-PIPG-Client`` header of every request (the audit log records it).
     """
 
-    def __init__(self, base_url: str, session_id: str, token: str, timeout: float = 10.0,
-                 client_name: str = CLIENT_NAME):  # fmt: skip
+    def __init__(
+        self, base_url: str, session_id: str, token: str, timeout: float = 10.0, client_name: str = CLIENT_NAME
+    ):
         self.base_url = base_url.rstrip("/")
         self.session_id = session_id
         headers = {"Authorization": f"Bearer {token}", "X-PIPG-Client": client_name}
@@ -87,7 +88,9 @@ class BackendClient:
         try:
             r = self._http.request(method, path, **kw)
         except httpx.HTTPError as e:
-            raise ConsoleError(f"{method} {path}: the service at {self.base_url} is unreachable ({type(e).__name__}: {e})") from None
+            raise ConsoleError(
+                f"{method} {path}: the service at {self.base_url} is unreachable ({type(e).__name__}: {e})"
+            ) from None
         if r.status_code >= 400:
             raise BackendError(method, path, r.status_code, _detail(r))
         return r
@@ -128,8 +131,13 @@ class BackendClient:
         doc = self._json("GET", f"{self._s}/targets", params=params)
         return doc.get("registration_id"), [TargetState.from_json(t) for t in doc.get("targets", [])]
 
-    def approve(self, plane: str, T_world_probe: np.ndarray | None = None, registration_id: str | None = None,
-                override_reason: str | None = None) -> dict[str, Any]:  # fmt: skip
+    def approve(
+        self,
+        plane: str,
+        T_world_probe: np.ndarray | None = None,
+        registration_id: str | None = None,
+        override_reason: str | None = None,
+    ) -> dict[str, Any]:
         """``POST .../targets/{plane}/approve``, with an adjusted (4,4) pose if given.
 
         ``override_reason`` sends ``override: true`` with it: needed for a target of a
@@ -182,8 +190,9 @@ class BackendClient:
         """
         path = f"/api/jobs/{job_id}/events"
         try:
-            with self._http.stream("GET", path, headers={"Accept": "text/event-stream"},
-                                   timeout=httpx.Timeout(10.0, read=timeout)) as r:  # fmt: skip
+            with self._http.stream(
+                "GET", path, headers={"Accept": "text/event-stream"}, timeout=httpx.Timeout(10.0, read=timeout)
+            ) as r:
                 if r.status_code >= 400:
                     r.read()
                     raise BackendError("GET", path, r.status_code, _detail(r))
@@ -215,10 +224,16 @@ class BackendClient:
         Raises:
             BackendError: 404/405 where the service offers no capture download.
         """
-        r = self._request("GET", f"{self._s}/captures/{capture_id}", timeout=120.0, headers={"Accept": "application/zip"})
+        r = self._request(
+            "GET", f"{self._s}/captures/{capture_id}", timeout=120.0, headers={"Accept": "application/zip"}
+        )
         if not r.headers.get("content-type", "").startswith(("application/zip", "application/octet-stream")):
-            raise BackendError("GET", f"{self._s}/captures/{capture_id}", r.status_code,
-                               f"expected the capture .zip, got {r.headers.get('content-type')!r}")  # fmt: skip
+            raise BackendError(
+                "GET",
+                f"{self._s}/captures/{capture_id}",
+                r.status_code,
+                f"expected the capture .zip, got {r.headers.get('content-type')!r}",
+            )
         path = Path(dest)
         path.write_bytes(r.content)
         return path

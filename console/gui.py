@@ -18,8 +18,8 @@ from __future__ import annotations
 import html
 import logging
 import threading
-from collections.abc import Sequence
-from typing import Any, Protocol
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Protocol, TypeAlias
 
 import numpy as np
 
@@ -42,6 +42,15 @@ from pipeline.geometry import (
 )
 from pipeline.spec import PLANE_TITLES
 
+if TYPE_CHECKING:  # viser is imported by the console's server only, when it starts
+    import viser
+
+# The ``type: ignore[misc]`` on assignments to a GUI input's ``value``: viser defines that property's setter
+# apart from its getter (another method in between), which mypy reads as a read-only property.
+
+#: What viser passes to a button's ``on_click`` callback.
+ButtonEvent: TypeAlias = "viser.GuiEvent[viser.GuiButtonHandle]"
+
 log = logging.getLogger(__name__)
 
 LAYER_LABELS = {
@@ -55,7 +64,6 @@ LAYER_LABELS = {
     "landmarks": "Landmarks",
     "targets": "Probe targets",
 }
-STATE_WORDS = {"proposed": "proposed", "approved": "approved", "rejected": "rejected"}
 
 
 class ConsoleActions(Protocol):
@@ -70,7 +78,9 @@ class ConsoleActions(Protocol):
 
     max_adjustment_m: float
 
-    def approve(self, plane: str, T_world_probe: np.ndarray | None = None, override_reason: str | None = None) -> str: ...
+    def approve(
+        self, plane: str, T_world_probe: np.ndarray | None = None, override_reason: str | None = None
+    ) -> str: ...
 
     def reject(self, plane: str) -> str: ...
 
@@ -90,13 +100,15 @@ class SessionGui:
         actions: What the buttons do.
     """
 
-    def __init__(self, server: Any, scene: SessionScene, actions: ConsoleActions):
+    def __init__(self, server: viser.ViserServer, scene: SessionScene, actions: ConsoleActions):
+        from viser import Icon  # imported already: ``server`` is viser's
+
         self.server, self.scene, self.actions = server, scene, actions
         self._lock = threading.RLock()
         self._targets: dict[str, TargetState] = {}
         self._adjuster: SkinAdjuster | None = None
         self._adjusted: np.ndarray | None = None
-        self._gizmo: Any = None
+        self._gizmo: viser.TransformControlsHandle | None = None
         self._quality = RegistrationQuality()
         self._quality_rid: str | None = None
         gui = server.gui
@@ -111,33 +123,49 @@ class SessionGui:
             self.plane = gui.add_dropdown("Plane", ("—",), initial_value="—", disabled=True)
             self.details = gui.add_markdown("")
             self.override_reason = gui.add_text(
-                "Override reason", "", visible=False,
+                "Override reason",
+                "",
+                visible=False,
                 hint="this registration is low-confidence: say why you approve anyway (recorded in the audit log)",
-            )  # fmt: skip
-            self.approve_btn = gui.add_button("Approve", color="green", icon="check", disabled=True,
-                                              hint="send this pose to the headset")  # fmt: skip
-            self.reject_btn = gui.add_button("Reject", color="red", icon="x", disabled=True,
-                                             hint="do not show this target to the operator")  # fmt: skip
-            self.focus_btn = gui.add_button("Look at target", icon="focus-2", disabled=True)
+            )
+            self.approve_btn = gui.add_button(
+                "Approve", color="green", icon=Icon.CHECK, disabled=True, hint="send this pose to the headset"
+            )
+            self.reject_btn = gui.add_button(
+                "Reject", color="red", icon=Icon.X, disabled=True, hint="do not show this target to the operator"
+            )
+            self.focus_btn = gui.add_button("Look at target", icon=Icon.FOCUS_2, disabled=True)
         with gui.add_folder("All planes", expand_by_default=False):
             self.table = gui.add_html("<em>No registration yet.</em>")
         with gui.add_folder("Fine adjustment", expand_by_default=False):
-            self.adjust = gui.add_checkbox("Adjust on the skin", False, disabled=True,
-                                           hint="drag the gizmo to slide on the skin; its ring turns about the normal")  # fmt: skip
+            self.adjust = gui.add_checkbox(
+                "Adjust on the skin",
+                False,
+                disabled=True,
+                hint="drag the gizmo to slide on the skin; its ring turns about the normal",
+            )
             self.adjust_info = gui.add_markdown("Select a target, then tick *Adjust on the skin*.")
-            self.approve_adjusted_btn = gui.add_button("Approve adjusted pose", color="green", icon="check", disabled=True)
-            self.reset_adjust_btn = gui.add_button("Reset to proposal", icon="arrow-back-up", disabled=True)
+            self.approve_adjusted_btn = gui.add_button(
+                "Approve adjusted pose", color="green", icon=Icon.CHECK, disabled=True
+            )
+            self.reset_adjust_btn = gui.add_button("Reset to proposal", icon=Icon.ARROW_BACK_UP, disabled=True)
         with gui.add_folder("Registration", expand_by_default=False):
             self.registration_info = gui.add_markdown("—")
-            self.rerun_btn = gui.add_button("Re-run registration", icon="refresh", disabled=True)
+            self.rerun_btn = gui.add_button("Re-run registration", icon=Icon.REFRESH, disabled=True)
         with gui.add_folder("Layers", expand_by_default=False):
             self.layer_boxes = {}
             for layer in LAYERS:
                 box = gui.add_checkbox(LAYER_LABELS.get(layer, layer), scene.layer_visible(layer))
-                box.on_update(lambda _e, layer=layer, box=box: scene.set_layer_visible(layer, box.value))
+
+                def toggle(_e: object, layer: str = layer, box: viser.GuiCheckboxHandle = box) -> None:
+                    scene.set_layer_visible(layer, box.value)
+
+                box.on_update(toggle)
                 self.layer_boxes[layer] = box
             self.colors = gui.add_dropdown("Point colours", ("body part", "sensor RGB"), initial_value="body part")
-            self.colors.on_update(lambda _e: scene.set_point_colors("part" if self.colors.value == "body part" else "rgb"))
+            self.colors.on_update(
+                lambda _e: scene.set_point_colors("part" if self.colors.value == "body part" else "rgb")
+            )
 
         self.plane.on_update(lambda _e: self._on_select(self.plane.value))
         self.approve_btn.on_click(lambda e: self._act(e, lambda p: self.actions.approve(p, None, self._override())))
@@ -159,20 +187,33 @@ class SessionGui:
             if simulation
             else ""
         )
-        sid = f'<div style="color:#666;font-size:0.85em">session {html.escape(session_id[:12])}</div>' if session_id else ""
+        sid = (
+            f'<div style="color:#666;font-size:0.85em">session {html.escape(session_id[:12])}</div>'
+            if session_id
+            else ""
+        )
         return f'{sim}<div style="font-weight:700;font-size:1.1em">PIPG remote expert</div>{sid}'
 
     def set_status(self, status: SessionStatus, job: JobStatus | None = None) -> None:
         """Show the session's state: headset link, videos, the latest registration job."""
         with self._lock:
             self.header.content = self._header_html(status.session_id, status.simulation)
-            head = ("connected" if status.headset_connected
-                    else "connection lost — approvals are queued" if status.headset_lost else "not connected")  # fmt: skip
+            head = (
+                "connected"
+                if status.headset_connected
+                else "connection lost — approvals are queued"
+                if status.headset_lost
+                else "not connected"
+            )
             fps = ", ".join(f"{k} {v:.0f} fps" for k, v in sorted(status.video_fps.items()))
             lines = [f"**Headset:** {head}" + (f" ({fps})" if fps and status.headset_connected else "")]
             job = job or status.latest_job
             if job is None:
-                lines.append("**Registration:** waiting for a capture" if not status.capture_ids else "**Registration:** not started")
+                lines.append(
+                    "**Registration:** waiting for a capture"
+                    if not status.capture_ids
+                    else "**Registration:** not started"
+                )
             elif job.active:
                 stage = (job.stage or job.state).replace("_", " ")
                 lines.append(f"**Registration:** {job.state} — {stage} ({100 * job.fraction:.0f} %)")
@@ -183,23 +224,25 @@ class SessionGui:
             self.status.content = "  \n".join(lines)
             self.progress.visible = bool(job is not None and job.active)
             if job is not None:
-                self.progress.value = float(np.clip(100.0 * job.fraction, 0.0, 100.0))
+                self.progress.value = float(np.clip(100.0 * job.fraction, 0.0, 100.0))  # type: ignore[misc]
             self.rerun_btn.disabled = not status.capture_ids or bool(job is not None and job.active)
             rid = status.latest_registration
             summary = status.registration_summaries.get(rid, {}) if rid else {}
-            if summary:
+            if rid and summary:
                 total = summary.get("total_s")
                 q = status.registration_qualities.get(rid, RegistrationQuality())
                 verdict = "**LOW CONFIDENCE**" if q.low_confidence else "passed" if q.assessed else "not assessed"
                 self.registration_info.content = "  \n".join(
-                    x for x in (
+                    x
+                    for x in (
                         f"**Quality check:** {verdict}",
                         f"**Posture:** {str(summary.get('posture', '?')).replace('_', ' ')}",
                         f"**Body model:** {summary.get('body_model', '?')}",
                         f"**Time:** {total:.1f} s" if isinstance(total, (int, float)) else "",
                         f"**Planes:** {len(summary.get('planes', []))}" if summary.get("planes") else "",
-                    ) if x
-                )  # fmt: skip
+                    )
+                    if x
+                )
 
     @staticmethod
     def _quality_html(quality: RegistrationQuality) -> str:
@@ -208,7 +251,8 @@ class SessionGui:
             '<div style="background:#b3261e;color:#fff;padding:6px 8px;border-radius:4px;margin-bottom:6px">'
             f'<div style="font-weight:700">{html.escape(LOW_CONFIDENCE_TITLE)}</div>'
             f'<ul style="margin:4px 0 0 0;padding-left:18px;font-size:0.85em">{items}</ul>'
-            '<div style="font-size:0.8em;margin-top:4px">Approving a target needs an <b>Override reason</b> (Target).</div>'
+            '<div style="font-size:0.8em;margin-top:4px">'
+            "Approving a target needs an <b>Override reason</b> (Target).</div>"
             "</div>"
         )
 
@@ -235,7 +279,8 @@ class SessionGui:
             self.quality_banner.visible = low
             self.override_reason.visible = low
             if new:
-                self.override_reason.value = ""  # a reason answers one registration's warning, not the next one's
+                # A reason answers one registration's warning, not the next one's.
+                self.override_reason.value = ""  # type: ignore[misc]
             self.approve_btn.label = "Approve (override)" if low else "Approve"
             self.approve_adjusted_btn.label = "Approve adjusted pose (override)" if low else "Approve adjusted pose"
             for button in (self.approve_btn, self.approve_adjusted_btn):
@@ -244,12 +289,13 @@ class SessionGui:
             for client in self.server.get_clients().values():
                 self.notify_quality(client)
 
-    def notify_quality(self, client: Any) -> None:
+    def notify_quality(self, client: viser.ClientHandle) -> None:
         """Tell one viewer that the shown registration is low-confidence (nothing if it is not)."""
         q = self._quality
         if q.low_confidence:
-            client.add_notification(LOW_CONFIDENCE_TITLE, "; ".join(q.reasons), color="red", with_close_button=True,
-                                    auto_close_seconds=None)  # fmt: skip
+            client.add_notification(
+                LOW_CONFIDENCE_TITLE, "; ".join(q.reasons), color="red", with_close_button=True, auto_close_seconds=None
+            )
 
     def _override(self) -> str | None:
         """The override reason an approval must send now: None for a registration whose check passed.
@@ -261,9 +307,11 @@ class SessionGui:
             return None
         reason = str(self.override_reason.value or "").strip()
         if not reason:
-            raise ConsoleError("this registration is low-confidence (" + "; ".join(self._quality.reasons) + "): check the "
-                               "targets, then type why you approve anyway in 'Override reason' (it is recorded in the "
-                               "audit log), or re-run the registration")  # fmt: skip
+            raise ConsoleError(
+                "this registration is low-confidence (" + "; ".join(self._quality.reasons) + "): check the "
+                "targets, then type why you approve anyway in 'Override reason' (it is recorded in the "
+                "audit log), or re-run the registration"
+            )
         return reason
 
     def set_targets(self, targets: Sequence[TargetState]) -> None:
@@ -276,7 +324,7 @@ class SessionGui:
                 if tuple(self.plane.options) != tuple(planes):
                     current = self.plane.value if self.plane.value in planes else planes[0]
                     self.plane.options = planes
-                    self.plane.value = current
+                    self.plane.value = current  # type: ignore[misc]
                 self.plane.disabled = False
             else:
                 self.plane.options = ("—",)
@@ -293,7 +341,7 @@ class SessionGui:
             rows.append(
                 f'<tr style="{"background:#eef4fb;" if sel else ""}"><td style="padding:1px 6px">'
                 f'<span style="color:{color};font-size:1.1em">●</span> <b>{html.escape(t.plane)}</b></td>'
-                f'<td style="padding:1px 6px;color:#444">{STATE_WORDS.get(t.state, t.state)}{extra}{ack}</td></tr>'
+                f'<td style="padding:1px 6px;color:#444">{t.state}{extra}{ack}</td></tr>'
             )
         return f'<table style="width:100%;font-size:0.85em;border-collapse:collapse">{"".join(rows)}</table>'
 
@@ -303,7 +351,7 @@ class SessionGui:
         """Select ``plane`` (from the dropdown or a click on its probe)."""
         with self._lock:
             if plane in self._targets and self.plane.value != plane:
-                self.plane.value = plane  # fires _on_select
+                self.plane.value = plane  # type: ignore[misc]  # fires _on_select
             else:
                 self._on_select(plane)
 
@@ -327,18 +375,17 @@ class SessionGui:
         for b in (self.approve_btn, self.reject_btn, self.focus_btn):
             b.disabled = not has
         self.adjust.disabled = not has or self.scene.result is None
-        if not has:
+        if t is None:
             self.details.content = ""
             return
-        state = STATE_WORDS.get(t.state, t.state)
         skin = "" if t.on_surface else "  \n⚠ *projection missed the skin: nearest surface point used*"
         self.details.content = (
-            f"**{plane_title(plane)}** — *{state}*{' (adjusted)' if t.adjusted else ''}  \n"
+            f"**{plane_title(plane)}** — *{t.state}*{' (adjusted)' if t.adjusted else ''}  \n"
             f"{html.escape(t.rule)}{skin}"
         )
         self.approve_btn.disabled = t.state == "approved" and not t.adjusted
 
-    def _on_focus(self, event: Any) -> None:
+    def _on_focus(self, event: ButtonEvent) -> None:
         plane = self.plane.value
         if plane not in self.scene.targets or event.client is None:
             return
@@ -348,7 +395,7 @@ class SessionGui:
 
     # ------------------------------------------------------------------ actions
 
-    def _act(self, event: Any, fn, need_plane: bool = True) -> None:
+    def _act(self, event: ButtonEvent, fn: Callable[[str], str], need_plane: bool = True) -> None:
         plane = self.plane.value
         if need_plane and plane not in self._targets:
             return
@@ -398,7 +445,7 @@ class SessionGui:
         self.reset_adjust_btn.disabled = True
         self.adjust_info.content = "Select a target, then tick *Adjust on the skin*."
 
-    def _on_gizmo(self, event: Any) -> None:
+    def _on_gizmo(self, event: viser.TransformControlsEvent) -> None:
         with self._lock:
             g = self._gizmo
             if self._adjuster is None or g is None:
@@ -438,7 +485,8 @@ class SessionGui:
             return probe
 
     def _show_adjustment(self, probe: np.ndarray) -> None:
-        assert self._adjuster is not None
+        if self._adjuster is None:
+            raise ConsoleError("no adjustment in progress: select a target and tick 'Adjust on the skin'")
         d = displacement(self._adjuster.proposal, probe, self.actions.max_adjustment_m)
         self._adjusted = probe
         self.scene.show_adjustment(probe, d.within_limit, d.limit_m)
@@ -459,7 +507,7 @@ class SessionGui:
             self._gizmo.position, self._gizmo.wxyz = T[:3, 3], matrix_to_wxyz(T[:3, :3])
             self._show_adjustment(self._adjuster.proposal)
 
-    def _on_approve_adjusted(self, event: Any) -> None:
+    def _on_approve_adjusted(self, event: ButtonEvent) -> None:
         with self._lock:
             pose = None if self._adjusted is None else self._adjusted.copy()
         if pose is None:
@@ -467,7 +515,7 @@ class SessionGui:
         self._act(event, lambda p: self.actions.approve(p, pose, self._override()))
 
 
-def _notify(event: Any, title: str, body: str, color: str) -> None:
+def _notify(event: ButtonEvent, title: str, body: str, color: str) -> None:
     client = getattr(event, "client", None)
     if client is not None:
         client.add_notification(title, body, auto_close_seconds=6.0 if color == "green" else 12.0, color=color)

@@ -31,9 +31,9 @@ All positions are in W (metres, +z up, viser's default up direction).
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 import cv2
 import numpy as np
@@ -45,6 +45,12 @@ from pipeline.capture import Capture
 from pipeline.geometry import matrix_to_wxyz, transform_points
 from pipeline.registration import RegistrationResult
 from pipeline.spec import MAX_ADJUSTMENT_M
+
+if TYPE_CHECKING:  # viser is imported by the console's server only, when it starts
+    import viser
+
+#: A viser scene-node handle, kept as its own type by :meth:`SessionScene._add`.
+NodeT = TypeVar("NodeT", bound="viser.SceneNodeHandle")
 
 #: Toggleable layers: name -> (root node, visible by default).
 LAYERS: Mapping[str, tuple[str, bool]] = {
@@ -171,7 +177,7 @@ class SessionScene:
         selected: The selected plane, if any.
     """
 
-    def __init__(self, scene: Any, max_points: int = MAX_DISPLAY_POINTS):
+    def __init__(self, scene: viser.SceneApi, max_points: int = MAX_DISPLAY_POINTS):
         self.scene = scene
         self.max_points = max_points
         self.capture: Capture | None = None
@@ -180,16 +186,16 @@ class SessionScene:
         self.selected: str | None = None
         self.point_colors = "part"
         self._lock = threading.RLock()
-        self._nodes: dict[str, tuple[str, Any]] = {}
+        self._nodes: dict[str, tuple[str, viser.SceneNodeHandle]] = {}
         self._point_idx: np.ndarray | None = None
-        self._click_cb: Any = None
+        self._click_cb: Callable[[str], None] | None = None
         self._layers = {k: v[1] for k, v in LAYERS.items()}
         for root, visible in LAYERS.values():
             self._add(root, "frame", self.scene.add_frame(root, show_axes=False, visible=visible))
 
     # ------------------------------------------------------------------ bookkeeping
 
-    def _add(self, name: str, kind: str, handle: Any) -> Any:
+    def _add(self, name: str, kind: str, handle: NodeT) -> NodeT:
         # Adding a node under an existing name replaces it in viser; only the bookkeeping changes here.
         self._nodes[name] = (kind, handle)
         return handle
@@ -206,7 +212,7 @@ class SessionScene:
         with self._lock:
             return {n: kind for n, (kind, _) in sorted(self._nodes.items())}
 
-    def handle(self, name: str) -> Any:
+    def handle(self, name: str) -> viser.SceneNodeHandle:
         """The viser handle of node ``name`` (KeyError if absent)."""
         with self._lock:
             return self._nodes[name][1]
@@ -259,11 +265,21 @@ class SessionScene:
                     name,
                     "frustum",
                     self.scene.add_camera_frustum(
-                        name, fov=float(fov), aspect=view.width / view.height, scale=0.07, thickness=0.002,
-                        color=palette.CAMERA, image=thumbnail(view.image), format="jpeg", jpeg_quality=80,
-                        wxyz=matrix_to_wxyz(T[:3, :3]), position=T[:3, 3], cast_shadow=False, receive_shadow=False,
+                        name,
+                        fov=float(fov),
+                        aspect=view.width / view.height,
+                        scale=0.07,
+                        thickness=0.002,
+                        color=palette.CAMERA,
+                        image=thumbnail(view.image),
+                        format="jpeg",
+                        jpeg_quality=80,
+                        wxyz=matrix_to_wxyz(T[:3, :3]),
+                        position=T[:3, 3],
+                        cast_shadow=False,
+                        receive_shadow=False,
                     ),
-                )  # fmt: skip
+                )
             self._remove_under("/capture/priors")
             for prior in capture.priors:
                 try:
@@ -275,10 +291,16 @@ class SessionScene:
                     name,
                     "mesh",
                     self.scene.add_mesh_simple(
-                        name, transform_points(T, prior.vertices.astype(np.float64)), prior.faces, color=palette.PRIOR,
-                        opacity=0.25, side="double", cast_shadow=False, receive_shadow=False,
+                        name,
+                        transform_points(T, prior.vertices.astype(np.float64)),
+                        prior.faces,
+                        color=palette.PRIOR,
+                        opacity=0.25,
+                        side="double",
+                        cast_shadow=False,
+                        receive_shadow=False,
                     ),
-                )  # fmt: skip
+                )
 
     def set_point_colors(self, mode: str) -> None:
         """``"part"`` (body part once segmented, grey unlabelled) or ``"rgb"`` (the sensor's colours)."""
@@ -303,7 +325,11 @@ class SessionScene:
         points = np.asarray(pc.points, np.float32)[idx]
         labels = self._point_labels()
         if labels is None:
-            colors = np.asarray(pc.colors)[idx] if pc.colors is not None else np.full((len(idx), 3), palette.UNLABELLED, np.uint8)
+            colors = (
+                np.asarray(pc.colors)[idx]
+                if pc.colors is not None
+                else np.full((len(idx), 3), palette.UNLABELLED, np.uint8)
+            )
             self._points("/capture/pointcloud/points", points, colors, 0.003)
             self._remove_under("/capture/background")
             return
@@ -316,12 +342,26 @@ class SessionScene:
         else:
             colors = np.full((int(body.sum()), 3), palette.UNLABELLED, np.uint8)
         self._points("/capture/pointcloud/points", points[body], colors, 0.0025)
-        self._points("/capture/background/points", points[~body], np.full((int((~body).sum()), 3), palette.BACKGROUND, np.uint8), 0.002)
+        self._points(
+            "/capture/background/points",
+            points[~body],
+            np.full((int((~body).sum()), 3), palette.BACKGROUND, np.uint8),
+            0.002,
+        )
 
     def _points(self, name: str, points: np.ndarray, colors: np.ndarray, size: float) -> None:
-        self._add(name, "pointcloud",
-                  self.scene.add_point_cloud(name, points.reshape(-1, 3), np.ascontiguousarray(colors).reshape(-1, 3),
-                                             point_size=size, point_shape="circle", precision="float32"))  # fmt: skip
+        self._add(
+            name,
+            "pointcloud",
+            self.scene.add_point_cloud(
+                name,
+                points.reshape(-1, 3),
+                np.ascontiguousarray(colors).reshape(-1, 3),
+                point_size=size,
+                point_shape="circle",
+                precision="float32",
+            ),
+        )
 
     # ------------------------------------------------------------------ registration
 
@@ -337,14 +377,28 @@ class SessionScene:
             self._add(
                 "/body/mesh",
                 "mesh",
-                self.scene.add_mesh_simple("/body/mesh", body.vertices, body.faces, color=palette.BODY, opacity=0.3,
-                                           side="double", cast_shadow=False, receive_shadow=False),
-            )  # fmt: skip
+                self.scene.add_mesh_simple(
+                    "/body/mesh",
+                    body.vertices,
+                    body.faces,
+                    color=palette.BODY,
+                    opacity=0.3,
+                    side="double",
+                    cast_shadow=False,
+                    receive_shadow=False,
+                ),
+            )
             self._draw_skeleton(result.skeleton)
             self._remove_under("/targets")
             self.targets = {}
-            self.set_targets([TargetState(t.plane, "proposed", t.T_world_probe, landmark=t.landmark, rule=t.rule,
-                                          on_surface=t.on_surface) for t in result.targets])  # fmt: skip
+            self.set_targets(
+                [
+                    TargetState(
+                        t.plane, "proposed", t.T_world_probe, landmark=t.landmark, rule=t.rule, on_surface=t.on_surface
+                    )
+                    for t in result.targets
+                ]
+            )
 
     def _draw_skeleton(self, sk: ThoracicSkeleton) -> None:
         self._remove_under("/skeleton")
@@ -357,26 +411,60 @@ class SessionScene:
             if group in groups:
                 name = f"/skeleton/{group}"
                 thick = 0.004 if group in ("sternum", "spine", "clavicles") else 0.0025
-                self._add(name, "lines", self.scene.add_line_segments(name, polyline_segments(groups[group]), color, thickness=thick))
+                self._add(
+                    name,
+                    "lines",
+                    self.scene.add_line_segments(name, polyline_segments(groups[group]), color, thickness=thick),
+                )
         if "skin" in groups:
-            self._add("/skin_lines/lines", "lines",
-                      self.scene.add_line_segments("/skin_lines/lines", polyline_segments(groups["skin"]), palette.SKIN_LINE,
-                                                   thickness=0.0015))  # fmt: skip
+            self._add(
+                "/skin_lines/lines",
+                "lines",
+                self.scene.add_line_segments(
+                    "/skin_lines/lines", polyline_segments(groups["skin"]), palette.SKIN_LINE, thickness=0.0015
+                ),
+            )
         key = [n for n in sk.landmarks if not is_reference_point(n)]
         ref = [n for n in sk.landmarks if is_reference_point(n)]
-        self._add("/landmarks/points", "pointcloud",
-                  self.scene.add_point_cloud("/landmarks/points", np.array([sk.landmarks[n] for n in key], np.float32).reshape(-1, 3),
-                                             palette.LANDMARK, point_size=0.007, point_shape="circle", precision="float32"))  # fmt: skip
+        self._add(
+            "/landmarks/points",
+            "pointcloud",
+            self.scene.add_point_cloud(
+                "/landmarks/points",
+                np.array([sk.landmarks[n] for n in key], np.float32).reshape(-1, 3),
+                palette.LANDMARK,
+                point_size=0.007,
+                point_shape="circle",
+                precision="float32",
+            ),
+        )
         if ref:
-            self._add("/skin_lines/points", "pointcloud",
-                      self.scene.add_point_cloud("/skin_lines/points", np.array([sk.landmarks[n] for n in ref], np.float32),
-                                                 palette.REFERENCE_POINT, point_size=0.004, point_shape="circle",
-                                                 precision="float32"))  # fmt: skip
+            self._add(
+                "/skin_lines/points",
+                "pointcloud",
+                self.scene.add_point_cloud(
+                    "/skin_lines/points",
+                    np.array([sk.landmarks[n] for n in ref], np.float32),
+                    palette.REFERENCE_POINT,
+                    point_size=0.004,
+                    point_shape="circle",
+                    precision="float32",
+                ),
+            )
         for lm in LABELLED_LANDMARKS:
             if lm in sk.landmarks:
                 name = f"/landmarks/labels/{lm}"
-                self._add(name, "label", self.scene.add_label(name, lm.replace("_", " "), position=sk.landmarks[lm],
-                                                              font_screen_scale=0.7, anchor="bottom-left"))  # fmt: skip
+                self._add(
+                    name,
+                    "label",
+                    self.scene.add_label(
+                        name,
+                        lm.replace("_", " "),
+                        position=sk.landmarks[lm],
+                        font_screen_scale=0.7,
+                        anchor="bottom-left",
+                    ),
+                )
 
     # ------------------------------------------------------------------ targets
 
@@ -398,8 +486,14 @@ class SessionScene:
     def _draw_target(self, t: TargetState) -> None:
         root = f"/targets/{t.plane}"
         self._remove_under(root, keep_root=False)
-        self._draw_probe(root, t.pose, palette.state_color(t.state), self._label(t),
-                         opacity=0.55 if t.state == "rejected" else None, sector=t.plane == self.selected)  # fmt: skip
+        self._draw_probe(
+            root,
+            t.pose,
+            palette.state_color(t.state),
+            self._label(t),
+            opacity=0.55 if t.state == "rejected" else None,
+            sector=t.plane == self.selected,
+        )
         self._attach_click(t.plane)
 
     def _label(self, t: TargetState) -> str:
@@ -408,24 +502,66 @@ class SessionScene:
         adj = " (adjusted)" if t.adjusted else ""
         return f"{sel}{t.plane} {mark}{adj}"
 
-    def _draw_probe(self, root: str, T: np.ndarray, color: palette.RGB, label: str | None, opacity: float | None = None,
-                    sector: bool = False) -> None:  # fmt: skip
+    def _draw_probe(
+        self,
+        root: str,
+        T: np.ndarray,
+        color: palette.RGB,
+        label: str | None,
+        opacity: float | None = None,
+        sector: bool = False,
+    ) -> None:
         T = np.asarray(T, dtype=np.float64)
-        self._add(root, "frame", self.scene.add_frame(root, show_axes=False, wxyz=matrix_to_wxyz(T[:3, :3]), position=T[:3, 3]))
+        self._add(
+            root,
+            "frame",
+            self.scene.add_frame(root, show_axes=False, wxyz=matrix_to_wxyz(T[:3, :3]), position=T[:3, 3]),
+        )
         w, d = PROBE_FACE
-        box = self.scene.add_box(f"{root}/transducer", color=color, dimensions=(w, d, PROBE_LENGTH), opacity=opacity,
-                                 position=(0.0, 0.0, -PROBE_LENGTH / 2), cast_shadow=False, receive_shadow=False)  # fmt: skip
+        box = self.scene.add_box(
+            f"{root}/transducer",
+            color=color,
+            dimensions=(w, d, PROBE_LENGTH),
+            opacity=opacity,
+            position=(0.0, 0.0, -PROBE_LENGTH / 2),
+            cast_shadow=False,
+            receive_shadow=False,
+        )
         self._add(f"{root}/transducer", "box", box)
         beam, marker = probe_segments(sector)
-        self._add(f"{root}/beam", "lines", self.scene.add_line_segments(f"{root}/beam", beam, palette.BEAM, thickness=0.002))
-        self._add(f"{root}/marker", "lines", self.scene.add_line_segments(f"{root}/marker", marker, palette.MARKER, thickness=0.003))
-        self._add(f"{root}/marker_tip", "sphere",
-                  self.scene.add_icosphere(f"{root}/marker_tip", radius=0.004, color=palette.MARKER, subdivisions=2,
-                                           position=(0.0, MARKER_LENGTH, 0.0), cast_shadow=False, receive_shadow=False))  # fmt: skip
+        self._add(
+            f"{root}/beam", "lines", self.scene.add_line_segments(f"{root}/beam", beam, palette.BEAM, thickness=0.002)
+        )
+        self._add(
+            f"{root}/marker",
+            "lines",
+            self.scene.add_line_segments(f"{root}/marker", marker, palette.MARKER, thickness=0.003),
+        )
+        self._add(
+            f"{root}/marker_tip",
+            "sphere",
+            self.scene.add_icosphere(
+                f"{root}/marker_tip",
+                radius=0.004,
+                color=palette.MARKER,
+                subdivisions=2,
+                position=(0.0, MARKER_LENGTH, 0.0),
+                cast_shadow=False,
+                receive_shadow=False,
+            ),
+        )
         if label is not None:
-            self._add(f"{root}/label", "label",
-                      self.scene.add_label(f"{root}/label", label, position=(0.0, 0.0, -PROBE_LENGTH - 0.01),
-                                           font_screen_scale=0.8, anchor="bottom-center"))  # fmt: skip
+            self._add(
+                f"{root}/label",
+                "label",
+                self.scene.add_label(
+                    f"{root}/label",
+                    label,
+                    position=(0.0, 0.0, -PROBE_LENGTH - 0.01),
+                    font_screen_scale=0.8,
+                    anchor="bottom-center",
+                ),
+            )
 
     def select(self, plane: str | None) -> None:
         """Mark ``plane`` as selected (▶ in its label, its imaging sector drawn); None clears it."""
@@ -435,7 +571,7 @@ class SessionScene:
                 if p is not None and p in self.targets:
                     self._draw_target(self.targets[p])
 
-    def on_target_click(self, callback) -> None:
+    def on_target_click(self, callback: Callable[[str], None]) -> None:
         """Call ``callback(plane)`` when a probe body is clicked in the scene (re-attached on redraw)."""
         with self._lock:
             self._click_cb = callback
@@ -447,7 +583,8 @@ class SessionScene:
         entry = self._nodes.get(f"/targets/{plane}/transducer")
         if cb is None or entry is None:
             return
-        entry[1].on_click(lambda _event, p=plane: cb(p))
+        box = cast("viser.BoxHandle", entry[1])  # the transducer is drawn as a box (_draw_probe)
+        box.on_click(lambda _event: cb(plane))
 
     # ------------------------------------------------------------------ adjustment preview
 
@@ -462,14 +599,18 @@ class SessionScene:
                 label = "adjusted" if within_limit else f"too far (> {100 * limit_m:g} cm)"
                 self._draw_probe("/adjust/probe", T_world_probe, color, label, opacity=0.85)
 
-    def add_gizmo(self, T_world_skin: np.ndarray) -> Any:
+    def add_gizmo(self, T_world_skin: np.ndarray) -> viser.TransformControlsHandle:
         """Transform controls in the skin frame: slide in its x-y plane (on the skin), spin about its z (the normal)."""
         with self._lock:
             T = np.asarray(T_world_skin, dtype=np.float64)
             g = self.scene.add_transform_controls(
-                "/adjust/gizmo", scale=0.12, active_axes=(True, True, False), depth_test=False,
-                wxyz=matrix_to_wxyz(T[:3, :3]), position=T[:3, 3],
-            )  # fmt: skip
+                "/adjust/gizmo",
+                scale=0.12,
+                active_axes=(True, True, False),
+                depth_test=False,
+                wxyz=matrix_to_wxyz(T[:3, :3]),
+                position=T[:3, 3],
+            )
             return self._add("/adjust/gizmo", "gizmo", g)
 
     def remove_adjustment(self) -> None:
@@ -520,5 +661,5 @@ def _perpendicular(v: np.ndarray, axis: np.ndarray) -> np.ndarray:
     return w / max(np.linalg.norm(w), 1e-9)
 
 
-def _remove(handle: Any) -> None:
+def _remove(handle: viser.SceneNodeHandle) -> None:
     handle.remove()

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import ipaddress
 import logging
 import shutil
 import tempfile
@@ -23,7 +22,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -32,22 +31,16 @@ from console.gui import SessionGui
 from console.scene import CameraPose, SessionScene
 from console.state import ConsoleError, JobStatus, SessionStatus
 from pipeline.capture import Capture, load_capture
+from pipeline.netaddr import is_loopback
 from pipeline.registration import load_result
 from pipeline.spec import MAX_ADJUSTMENT_M
+
+if TYPE_CHECKING:  # imported when the console starts (start()), not with this module
+    import viser
 
 log = logging.getLogger(__name__)
 
 CaptureLoader = Callable[[str], Capture]
-
-
-def is_loopback(host: str) -> bool:
-    """Whether ``host`` is a loopback address (a host name may resolve to any interface: not loopback)."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 class ConsoleServer:
@@ -78,17 +71,26 @@ class ConsoleServer:
             read from ``GET /api/spec`` at the first poll (until then the default of its setting).
     """
 
-    def __init__(self, client: BackendClient, *, host: str = "127.0.0.1", port: int = 8081, poll_interval: float = 1.0,
-                 capture_loader: CaptureLoader | None = None):  # fmt: skip
+    def __init__(
+        self,
+        client: BackendClient,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8081,
+        poll_interval: float = 1.0,
+        capture_loader: CaptureLoader | None = None,
+    ):
         if not is_loopback(host):
-            raise ValueError(f"the 3D console listens on loopback only, not on {host!r}: viser checks no credential "
-                             "and acts as the session's expert; the service proxies it behind the expert's "
-                             "credential (docs/console.md)")  # fmt: skip
+            raise ValueError(
+                f"the 3D console listens on loopback only, not on {host!r}: viser checks no credential "
+                "and acts as the session's expert; the service proxies it behind the expert's "
+                "credential (docs/console.md)"
+            )
         self.client = client
         self.host, self._port = host, port
         self.poll_interval = poll_interval
         self.capture_loader = capture_loader
-        self.viser: Any = None
+        self.viser: viser.ViserServer | None = None
         self.scene: SessionScene | None = None
         self.gui: SessionGui | None = None
         self.status: SessionStatus | None = None
@@ -171,7 +173,8 @@ class ConsoleServer:
     def refresh(self) -> None:
         """One round: session status, new capture or registration, target decisions."""
         with self._lock:
-            assert self.scene is not None and self.gui is not None
+            if self.scene is None or self.gui is None:
+                raise ConsoleError("the console has no scene to refresh: start it first")
             if not self._spec_read:
                 # Why from the service: the limit is its setting, so a panel that checked the default would
                 # offer approvals the service refuses (or refuse some it accepts).
@@ -233,12 +236,20 @@ class ConsoleServer:
         cam.position, cam.look_at, cam.up = pose.position, pose.look_at, pose.up
         if not initial_only:
             for client in self.viser.get_clients().values():
-                client.camera.position, client.camera.look_at, client.camera.up_direction = pose.position, pose.look_at, pose.up
+                client.camera.position, client.camera.look_at, client.camera.up_direction = (
+                    pose.position,
+                    pose.look_at,
+                    pose.up,
+                )
 
-    def _on_client(self, client: Any) -> None:
+    def _on_client(self, client: viser.ClientHandle) -> None:
         pose = self.scene.camera_pose() if self.scene is not None else None
         if pose is not None:
-            client.camera.position, client.camera.look_at, client.camera.up_direction = pose.position, pose.look_at, pose.up
+            client.camera.position, client.camera.look_at, client.camera.up_direction = (
+                pose.position,
+                pose.look_at,
+                pose.up,
+            )
         if self.gui is not None:
             self.gui.notify_quality(client)
 
@@ -273,8 +284,9 @@ class ConsoleServer:
         Raises:
             BackendError: the service's refusal (409: low-confidence and no override; 422...).
         """
-        out = self.client.approve(plane, T_world_probe, registration_id=self.registration_id,
-                                  override_reason=override_reason)  # fmt: skip
+        out = self.client.approve(
+            plane, T_world_probe, registration_id=self.registration_id, override_reason=override_reason
+        )
         self.refresh_safely()
         what = "adjusted pose" if T_world_probe is not None else "proposed pose"
         if not out.get("created", True):
@@ -291,7 +303,11 @@ class ConsoleServer:
         return f"{plane}: rejected" + (" (withdrawn from the headset)" if out.get("withdrawn") else "")
 
     def rerun_registration(self) -> str:
-        capture = self.status.registration_captures.get(self.registration_id) if self.status and self.registration_id else None
+        capture = (
+            self.status.registration_captures.get(self.registration_id)
+            if self.status and self.registration_id
+            else None
+        )
         job = self.client.start_registration(capture)
         self.refresh_safely()
         return f"registration queued (job {job.job_id[:8]})"

@@ -15,7 +15,7 @@ import numpy as np
 
 from pipeline.errors import PipgError
 from pipeline.geometry import NotRigidError, check_rigid
-from pipeline.spec import TARGET_STATES
+from pipeline.spec import ACTIVE_JOB_STATES, TARGET_STATES
 
 #: The warning the panel and the page show above a low-confidence registration (the same words).
 LOW_CONFIDENCE_TITLE = "Low-confidence registration — check before approving"
@@ -89,7 +89,8 @@ class TargetState:
         state = str(d.get("state", "proposed"))
         if state not in TARGET_STATES:
             raise ConsoleError(f"target {plane!r}: unknown state {state!r}")
-        details = d.get("details") if isinstance(d.get("details"), Mapping) else {}
+        raw_details = d.get("details")
+        details: Mapping[str, Any] = raw_details if isinstance(raw_details, Mapping) else {}
         approval = d.get("approval") if isinstance(d.get("approval"), Mapping) else None
         approved_pose = None
         approval_id = d.get("approval_id")
@@ -172,11 +173,12 @@ class JobStatus:
 
     @property
     def active(self) -> bool:
-        return self.state in ("queued", "running")
+        return self.state in ACTIVE_JOB_STATES
 
     @staticmethod
     def from_json(d: Mapping[str, Any]) -> JobStatus:
-        result = d.get("result") if isinstance(d.get("result"), Mapping) else {}
+        raw_result = d.get("result")
+        result: Mapping[str, Any] = raw_result if isinstance(raw_result, Mapping) else {}
         return JobStatus(
             job_id=str(d["job_id"]),
             state=str(d["state"]),
@@ -245,11 +247,15 @@ class SessionStatus:
             video_fps={str(k): float(v.get("fps") or 0.0) for k, v in video.items() if isinstance(v, Mapping)},
             capture_ids=tuple(str(c["id"]) for c in captures),
             simulation=bool(captures[-1].get("simulation", False)) if captures else False,
-            jobs=tuple(JobStatus.from_json(j) for j in d.get("jobs") or [] if j.get("kind", "registration") == "registration"),
+            jobs=tuple(
+                JobStatus.from_json(j) for j in d.get("jobs") or [] if j.get("kind", "registration") == "registration"
+            ),
             registration_ids=tuple(str(r["id"]) for r in registrations),
             registration_summaries={str(r["id"]): dict(r.get("summary") or {}) for r in registrations},
             registration_captures={str(r["id"]): str(r.get("capture_id")) for r in registrations},
-            registration_qualities={str(r["id"]): RegistrationQuality.from_json(r.get("quality")) for r in registrations},
+            registration_qualities={
+                str(r["id"]): RegistrationQuality.from_json(r.get("quality")) for r in registrations
+            },
         )
 
 

@@ -283,7 +283,12 @@ def validate_capture(capture: Capture, limits: CaptureLimits = CaptureLimits()) 
         raise CaptureError(f"view ids must be unique, got {ids}")
     for v in capture.views:
         where = f"view {v.id!r}"
-        if not isinstance(v.image, np.ndarray) or v.image.ndim != 3 or v.image.shape[2] != 3 or v.image.dtype != np.uint8:
+        if (
+            not isinstance(v.image, np.ndarray)
+            or v.image.ndim != 3
+            or v.image.shape[2] != 3
+            or v.image.dtype != np.uint8
+        ):
             got = getattr(v.image, "shape", type(v.image).__name__)
             raise CaptureError(f"{where}: image must be an (H,W,3) uint8 RGB array, got {got}")
         if v.image.shape[0] * v.image.shape[1] > limits.max_image_pixels:
@@ -391,9 +396,12 @@ class _Source:
             raise
         try:
             self._entries = index_zip(
-                self._zip, str(path), max_bytes=limits.max_unpacked_bytes,
-                max_ratio=limits.max_compression_ratio, exempt_bytes=limits.ratio_exempt_bytes,
-            )  # fmt: skip
+                self._zip,
+                str(path),
+                max_bytes=limits.max_unpacked_bytes,
+                max_ratio=limits.max_compression_ratio,
+                exempt_bytes=limits.ratio_exempt_bytes,
+            )
         except CaptureError:
             self.close()
             raise
@@ -434,9 +442,12 @@ _POINTCLOUD_ARRAYS = ("points", "normals", "colors", "confidence", "sensor_origi
 
 
 def _load_npz(
-    src: _Source, rel: str, limits: CaptureLimits, rows: Mapping[str, tuple[int, str]],
+    src: _Source,
+    rel: str,
+    limits: CaptureLimits,
+    rows: Mapping[str, tuple[int, str]],
     keys: Collection[str] | None = None,
-) -> dict[str, np.ndarray]:  # fmt: skip
+) -> dict[str, np.ndarray]:
     """The arrays ``keys`` (all when None) of the .npz ``rel``.
 
     Every array's header is checked (dtype, rows) and their bytes are charged to the
@@ -505,8 +516,9 @@ def load_capture(path: str | os.PathLike[str], limits: CaptureLimits = CaptureLi
         src.close()
 
 
-def _decode_view(src: _Source, rel: str, limits: CaptureLimits, expected: tuple[int | None, int | None] | None,
-                 where: str) -> np.ndarray:  # fmt: skip
+def _decode_view(
+    src: _Source, rel: str, limits: CaptureLimits, expected: tuple[int | None, int | None] | None, where: str
+) -> np.ndarray:
     """The (H,W,3) RGB pixels of the view image ``rel``, its size checked from the header first.
 
     The pixel limit, the manifest's width and height and the budget are all checked
@@ -524,7 +536,9 @@ def _decode_view(src: _Source, rel: str, limits: CaptureLimits, expected: tuple[
     if bgr is None:
         raise CaptureError(f"{rel}: not a readable image")
     if bgr.shape[:2] != (height, width):
-        raise CaptureError(f"{rel}: decodes to {bgr.shape[1]}x{bgr.shape[0]} pixels, but its header says {width}x{height}")
+        raise CaptureError(
+            f"{rel}: decodes to {bgr.shape[1]}x{bgr.shape[0]} pixels, but its header says {width}x{height}"
+        )
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
@@ -535,7 +549,9 @@ def _load(src: _Source, limits: CaptureLimits) -> Capture:
     if manifest.get("format") != FORMAT_NAME:
         raise CaptureError(f"{MANIFEST}: 'format' must be {FORMAT_NAME!r}, got {manifest.get('format')!r}")
     if manifest.get("version") != FORMAT_VERSION:
-        raise CaptureError(f"{MANIFEST}: unsupported version {manifest.get('version')!r} (this PIPG reads {FORMAT_VERSION})")
+        raise CaptureError(
+            f"{MANIFEST}: unsupported version {manifest.get('version')!r} (this PIPG reads {FORMAT_VERSION})"
+        )
 
     views_json = _require(manifest, "views", MANIFEST)
     if not isinstance(views_json, list):
@@ -559,17 +575,29 @@ def _load(src: _Source, limits: CaptureLimits) -> Capture:
                 id=vid,
                 image=image,
                 K=_as_matrix(f"view {vid!r}: K", _require(vj, "K", where), (3, 3)),
-                T_world_camera=_as_matrix(f"view {vid!r}: T_world_camera", _require(vj, "T_world_camera", where), (4, 4)),
+                T_world_camera=_as_matrix(
+                    f"view {vid!r}: T_world_camera", _require(vj, "T_world_camera", where), (4, 4)
+                ),
                 timestamp=_as_number(f"{where}: timestamp", vj.get("timestamp", 0.0)),
             )
         )
 
     pc_rel = str(_require(manifest, "pointcloud", MANIFEST))
     point_rows = (limits.max_points, "points")
-    pcz = _load_npz(src, pc_rel, limits, keys=_POINTCLOUD_ARRAYS, rows={
-        "points": point_rows, "normals": point_rows, "colors": point_rows, "confidence": point_rows,
-        "sensor_index": point_rows, "sensor_origins": (limits.max_sensor_origins, "origins"),
-    })  # fmt: skip
+    pcz = _load_npz(
+        src,
+        pc_rel,
+        limits,
+        keys=_POINTCLOUD_ARRAYS,
+        rows={
+            "points": point_rows,
+            "normals": point_rows,
+            "colors": point_rows,
+            "confidence": point_rows,
+            "sensor_index": point_rows,
+            "sensor_origins": (limits.max_sensor_origins, "origins"),
+        },
+    )
     if "points" not in pcz:
         raise CaptureError(f"{pc_rel}: missing the 'points' array")
     pointcloud = PointCloud(
@@ -680,7 +708,8 @@ def _write_tree(capture: Capture, root: Path, extras: Mapping[str, bytes]) -> No
         arrays["sensor_origins"] = np.asarray(pc.sensor_origins, np.float32)
     if pc.sensor_index is not None:
         arrays["sensor_index"] = np.asarray(pc.sensor_index, np.int32)
-    np.savez_compressed(root / "pointcloud.npz", **arrays)
+    # numpy's stub: mypy assumes an unpacked dict may fill `allow_pickle: bool` (numpy >= 2.1) as well.
+    np.savez_compressed(root / "pointcloud.npz", **arrays)  # type: ignore[arg-type]
     if capture.priors:
         (root / "priors").mkdir()
     for p, pj in zip(capture.priors, manifest["priors"]):
@@ -692,7 +721,7 @@ def _write_tree(capture: Capture, root: Path, extras: Mapping[str, bytes]) -> No
             part_names=np.array(p.part_names),
             joints=np.asarray(p.joints, np.float32),
             joint_names=np.array(p.joint_names),
-            **{k: np.asarray(v) for k, v in p.params.items()},
+            **{k: np.asarray(v) for k, v in p.params.items()},  # type: ignore[arg-type]  # as above
         )
     for rel, data in extras.items():
         rp = PurePosixPath(rel)

@@ -150,7 +150,9 @@ def wxyz_to_matrix(wxyz: np.ndarray) -> np.ndarray:
     return Rotation.from_quat([x, y, z, w]).as_matrix()
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+def look_at(
+    eye: np.ndarray, target: np.ndarray, up: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 1.0)
+) -> np.ndarray:
     """``T_world_camera`` of an OpenCV camera (x right, y down, z forward) at ``eye`` looking at ``target``."""
     z = normalize(np.asarray(target, float) - np.asarray(eye, float))
     x = np.cross(z, up)

@@ -24,7 +24,15 @@ from pipeline.spec import LYING_POSTURES, POSTURES, RAISED_POSTURES
 
 #: What each posture normally rests on.
 SUPPORTS: Mapping[str, str] = MappingProxyType(
-    {"supine": "bed", "left_lateral": "bed", "right_lateral": "bed", "prone": "bed", "semi_recumbent": "bed", "seated": "chair", "standing": "floor"}
+    {
+        "supine": "bed",
+        "left_lateral": "bed",
+        "right_lateral": "bed",
+        "prone": "bed",
+        "semi_recumbent": "bed",
+        "seated": "chair",
+        "standing": "floor",
+    }
 )
 
 # Trunk elevation above horizontal (degrees) that separates lying, semi-recumbent (head of bed
@@ -37,8 +45,14 @@ Vector = tuple[float, float, float]
 
 
 def _frame(left: Vector, posterior: Vector, cranial: Vector) -> np.ndarray:
+    """The rotation whose columns are the body's left, posterior and cranial axes.
+
+    Raises:
+        ValueError: the axes are not orthonormal and right-handed (a wrong table entry).
+    """
     R = np.column_stack([left, posterior, cranial]).astype(float)
-    assert np.allclose(R.T @ R, np.eye(3), atol=1e-9) and np.linalg.det(R) > 0
+    if not (np.allclose(R.T @ R, np.eye(3), atol=1e-9) and np.linalg.det(R) > 0):
+        raise ValueError(f"posture axes {left}, {posterior}, {cranial} are not a right-handed orthonormal frame")
     return R
 
 
@@ -121,10 +135,16 @@ def mirror_segments(segments: Mapping[str, Vector]) -> dict[str, Vector]:
 
 FAMILIES: Mapping[str, PostureFamily] = MappingProxyType(
     {
-        "supine": PostureFamily("supine", _frame((0, -1, 0), (0, 0, -1), (1, 0, 0)), {**_ARMS_AT_SIDES, **_LEGS_STRAIGHT}, "bed"),
-        "prone": PostureFamily("prone", _frame((0, 1, 0), (0, 0, 1), (1, 0, 0)), {**_ARMS_AT_SIDES, **_LEGS_STRAIGHT}, "bed"),
+        "supine": PostureFamily(
+            "supine", _frame((0, -1, 0), (0, 0, -1), (1, 0, 0)), {**_ARMS_AT_SIDES, **_LEGS_STRAIGHT}, "bed"
+        ),
+        "prone": PostureFamily(
+            "prone", _frame((0, 1, 0), (0, 0, 1), (1, 0, 0)), {**_ARMS_AT_SIDES, **_LEGS_STRAIGHT}, "bed"
+        ),
         "left_lateral": PostureFamily("left_lateral", _frame((0, 0, -1), (0, 1, 0), (1, 0, 0)), _LEFT_LATERAL, "bed"),
-        "right_lateral": PostureFamily("right_lateral", _frame((0, 0, 1), (0, -1, 0), (1, 0, 0)), mirror_segments(_LEFT_LATERAL), "bed"),
+        "right_lateral": PostureFamily(
+            "right_lateral", _frame((0, 0, 1), (0, -1, 0), (1, 0, 0)), mirror_segments(_LEFT_LATERAL), "bed"
+        ),
         "semi_recumbent": PostureFamily(
             "semi_recumbent",
             _incline(SEMI_RECUMBENT_ANGLE),
@@ -137,7 +157,8 @@ FAMILIES: Mapping[str, PostureFamily] = MappingProxyType(
         ),
     }
 )
-assert set(FAMILIES) == set(POSTURES)
+if set(FAMILIES) != set(POSTURES):  # a posture added to the spec needs its family here
+    raise RuntimeError(f"pipeline.postures: FAMILIES and POSTURES differ in {sorted(set(FAMILIES) ^ set(POSTURES))}")
 
 
 def support_frame(heading: np.ndarray, up: np.ndarray) -> np.ndarray:
@@ -164,7 +185,12 @@ def classify_posture(joints: Mapping[str, np.ndarray], up: np.ndarray) -> str:
     posterior = np.cross(cranial, left)
     elevation = np.degrees(np.arcsin(np.clip(cranial @ up, -1.0, 1.0)))
     if abs(elevation) <= _LYING_MAX_ELEVATION:
-        downs = {"supine": -posterior @ up, "prone": posterior @ up, "left_lateral": -left @ up, "right_lateral": left @ up}
+        downs = {
+            "supine": -posterior @ up,
+            "prone": posterior @ up,
+            "left_lateral": -left @ up,
+            "right_lateral": left @ up,
+        }
         return max(downs, key=lambda k: downs[k])
     if elevation <= _RAISED_MAX_ELEVATION and posterior @ up < 0:
         return "semi_recumbent"

@@ -77,10 +77,19 @@ JobStateName = Literal["queued", "running", "done", "failed", "cancelled"]
 JOB_STATES: tuple[JobStateName, ...] = get_args(JobStateName)
 #: The states a job never leaves.
 TERMINAL_JOB_STATES: frozenset[JobStateName] = frozenset({"done", "failed", "cancelled"})
+#: The states of a job still to finish (a restarted service fails those a previous one left).
+ACTIVE_JOB_STATES: tuple[JobStateName, ...] = tuple(s for s in JOB_STATES if s not in TERMINAL_JOB_STATES)
 
 #: A proposed target's state: the expert approves or rejects it (docs/protocol.md).
 TargetStateName = Literal["proposed", "approved", "rejected"]
 TARGET_STATES: tuple[TargetStateName, ...] = get_args(TargetStateName)
+
+#: What a session's token authorises: the headset's or the expert's requests (docs/protocol.md).
+SessionRole = Literal["headset", "expert"]
+SESSION_ROLES: tuple[SessionRole, ...] = get_args(SessionRole)
+#: Who may decide on a target: a session's roles, or the operator (with the operator token).
+Decider = Literal[SessionRole, "operator"]
+DECIDERS: tuple[Decider, ...] = get_args(Decider)
 
 #: Largest distance (m) between an expert's adjusted probe position and the proposed one: the
 #: probe stays on the patient, near the rule's site. The default of the service's
@@ -88,6 +97,8 @@ TARGET_STATES: tuple[TargetStateName, ...] = get_args(TargetStateName)
 MAX_ADJUSTMENT_M = 0.05
 
 __all__ = [
+    "ACTIVE_JOB_STATES",
+    "DECIDERS",
     "DEFAULT_PRESET",
     "JOB_STATES",
     "LYING_POSTURES",
@@ -100,13 +111,16 @@ __all__ = [
     "PRIORS",
     "RAISED_POSTURES",
     "RESULT_FILES",
+    "SESSION_ROLES",
     "TARGET_STATES",
     "TERMINAL_JOB_STATES",
+    "Decider",
     "JobStateName",
     "Mode",
     "Posture",
     "Preset",
     "PriorsName",
     "ResultFile",
+    "SessionRole",
     "TargetStateName",
 ]

@@ -132,7 +132,7 @@ class DirectoryReadLimit(io.RawIOBase):
                     f"{self.where}: its zip directory is {wanted} bytes; the limit is {self.limit} "
                     "(a capture lists a few hundred files at most)"
                 )
-        return self.raw.read(size)
+        return self.raw.read(-1 if size is None else size)
 
     def _remaining(self) -> int:
         here = self.raw.tell()
@@ -389,7 +389,9 @@ def parse_json(data: bytes, what: str, *, max_depth: int) -> Any:
     def bounded_int(text: str) -> int:
         digits = len(text.lstrip("-"))
         if digits > MAX_JSON_INT_DIGITS:
-            raise CaptureError(f"{what}: holds an integer of {digits} digits; at most {MAX_JSON_INT_DIGITS} are accepted")
+            raise CaptureError(
+                f"{what}: holds an integer of {digits} digits; at most {MAX_JSON_INT_DIGITS} are accepted"
+            )
         return int(text)
 
     try:

@@ -12,12 +12,21 @@ from pathlib import Path
 
 from pipeline.errors import PipgError
 
+#: The command's name and its line in ``pipg --help``, which lists it without running :func:`register`.
+NAME = "audit"
+HELP = "export a deleted session's record (tombstone and audit log) as JSON or CSV"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("audit", help="export a deleted session's record (tombstone and audit log) as JSON or CSV",
-                       description="Without SESSION, lists the deleted sessions whose records are kept.")  # fmt: skip
-    p.add_argument("session", nargs="?", default=None, help="a deleted session's id (default: list the deleted sessions)")
-    p.add_argument("--data-dir", default=None, help="the service's data directory (default $PIPG_DATA_DIR or ./pipg-data)")
+    p = sub.add_parser(
+        NAME, help=HELP, description="Without SESSION, lists the deleted sessions whose records are kept."
+    )
+    p.add_argument(
+        "session", nargs="?", default=None, help="a deleted session's id (default: list the deleted sessions)"
+    )
+    p.add_argument(
+        "--data-dir", default=None, help="the service's data directory (default $PIPG_DATA_DIR or ./pipg-data)"
+    )
     p.add_argument("--format", choices=("json", "csv"), default="json", help="output format (default json)")
     p.add_argument("--out", default=None, help="write to this file (default: standard output)")
     p.set_defaults(func=run)
@@ -41,8 +50,11 @@ def run(args: argparse.Namespace) -> int:
             record = retention.session_record(storage, args.session)
             if record is None:
                 live = storage.get_session(args.session) is not None
-                raise PipgError(f"session {args.session} is not deleted; its audit is served at "
-                                "GET /api/sessions/{id}/audit" if live else f"no deleted session {args.session}")  # fmt: skip
+                raise PipgError(
+                    f"session {args.session} is not deleted; its audit is served at GET /api/sessions/{{id}}/audit"
+                    if live
+                    else f"no deleted session {args.session}"
+                )
             text = retention.render(record, args.format)
     finally:
         storage.close()

@@ -13,6 +13,11 @@ QUICK_PRESET = "small"
 DEFAULT_OUT = "bench-report"
 
 
+#: The command's name and its line in ``pipg --help``, which lists it without running :func:`register`.
+NAME = "bench"
+HELP = "benchmark on a synthetic cohort: the paper's Table 1 and 2, runtime, memory (SIMULATION)"
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     from pipeline.benchmark import BENCH_POSTURES, PLANE_SETS
     from pipeline.benchmark.config import PUSH_DIRECTIONS
@@ -22,8 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     hmr = HMRConfig()
 
     p = sub.add_parser(
-        "bench",
-        help="benchmark on a synthetic cohort: the paper's Table 1 and 2, runtime, memory (SIMULATION)",
+        NAME,
+        help=HELP,
         description=(
             "Simulate N subjects in each posture, register every capture in the paper's three configurations "
             "and score each scan plane against the simulation's ground truth. Writes report.md, report.json "
@@ -31,25 +36,63 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument(
-        "suite", nargs="?", choices=("synthetic", "real"), default="synthetic",
+        "suite",
+        nargs="?",
+        choices=("synthetic", "real"),
+        default="synthetic",
         help="synthetic: the simulated cohort (default); real: SegFit's EgoBody development scans (--data)",
-    )  # fmt: skip
+    )
     p.add_argument("--data", default=None, help="real: SegFit's example/egobody folder (default $PIPG_REAL_DATA)")
-    p.add_argument("--variants", nargs="+", choices=("upright", "lying"), default=["upright", "lying"], help="real: capture variants (default both)")
+    p.add_argument(
+        "--variants",
+        nargs="+",
+        choices=("upright", "lying"),
+        default=["upright", "lying"],
+        help="real: capture variants (default both)",
+    )
     p.add_argument("--limit", type=positive_int, default=None, help="real: score only the first N persons")
     p.add_argument("--n", type=positive_int, default=None, help="number of subjects (default 10; --quick: 2)")
-    p.add_argument("--seed", type=non_negative_int, default=0, help="the same seed gives the same cohort, captures and novices (default 0)")
-    p.add_argument("--quick", action="store_true", help=f"{QUICK_SUBJECTS} subjects on the '{QUICK_PRESET}' simulator preset")
+    p.add_argument(
+        "--seed",
+        type=non_negative_int,
+        default=0,
+        help="the same seed gives the same cohort, captures and novices (default 0)",
+    )
+    p.add_argument(
+        "--quick", action="store_true", help=f"{QUICK_SUBJECTS} subjects on the '{QUICK_PRESET}' simulator preset"
+    )
     p.add_argument("--out", default=DEFAULT_OUT, help=f"report directory (default {DEFAULT_OUT}/)")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty --out")
-    p.add_argument("--postures", nargs="+", choices=BENCH_POSTURES, default=["supine", "left_lateral"], help="default: supine left_lateral")
-    p.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES), help="registration configurations (default: all three)")
     p.add_argument(
-        "--priors", choices=PRIORS, default="auto",
+        "--postures",
+        nargs="+",
+        choices=BENCH_POSTURES,
+        default=["supine", "left_lateral"],
+        help="default: supine left_lateral",
+    )
+    p.add_argument(
+        "--modes",
+        nargs="+",
+        choices=MODES,
+        default=list(MODES),
+        help="registration configurations (default: all three)",
+    )
+    p.add_argument(
+        "--priors",
+        choices=PRIORS,
+        default="auto",
         help="auto: the simulated mesh-recovery priors (default); pointcloud: the prior-free start (use --modes full)",
-    )  # fmt: skip
-    p.add_argument("--preset", default=None, help="simulator preset: default (paper-like) or small (fast); --quick: small")
-    p.add_argument("--depth-noise", type=float, default=1.0, metavar="SCALE", help="factor on the ToF depth noise σ(z) (default 1; 0: noiseless)")
+    )
+    p.add_argument(
+        "--preset", default=None, help="simulator preset: default (paper-like) or small (fast); --quick: small"
+    )
+    p.add_argument(
+        "--depth-noise",
+        type=float,
+        default=1.0,
+        metavar="SCALE",
+        help="factor on the ToF depth noise σ(z) (default 1; 0: noiseless)",
+    )
     p.add_argument(
         "--prior-bias",
         default=None,
@@ -59,18 +102,41 @@ def register(sub: argparse._SubParsersAction) -> None:
             f"(default {1000 * hmr.depth_bias_mean:g},{1000 * hmr.depth_bias_sd:g})"
         ),
     )
-    p.add_argument("--planes", choices=PLANE_SETS, default="paper", help="paper: the paper's measured planes per posture (default); all: every offered plane")
-    p.add_argument("--compliance-mm", type=float, default=10.0, help="novice's slip along the skin, SD per direction in mm (default 10)")
-    p.add_argument("--compliance-tilt-deg", type=float, default=5.0, help="novice's tilt error SD in degrees (default 5)")
-    p.add_argument("--compliance-spin-deg", type=float, default=5.0, help="novice's spin error SD in degrees (default 5)")
     p.add_argument(
-        "--push", choices=PUSH_DIRECTIONS, default="beam",
-        help="e_depth: push the probe onto the skin along the predicted beam (default, as the paper) or skin normal",
-    )  # fmt: skip
-    p.add_argument(
-        "--threads", type=non_negative_int, default=1, help="torch intra-op threads during the run (default 1: the same figures on any machine; 0: torch's default)"
+        "--planes",
+        choices=PLANE_SETS,
+        default="paper",
+        help="paper: the paper's measured planes per posture (default); all: every offered plane",
     )
-    p.add_argument("--no-stratify", action="store_true", help="take the first subjects drawn instead of alternating sex and BMI band")
+    p.add_argument(
+        "--compliance-mm",
+        type=float,
+        default=10.0,
+        help="novice's slip along the skin, SD per direction in mm (default 10)",
+    )
+    p.add_argument(
+        "--compliance-tilt-deg", type=float, default=5.0, help="novice's tilt error SD in degrees (default 5)"
+    )
+    p.add_argument(
+        "--compliance-spin-deg", type=float, default=5.0, help="novice's spin error SD in degrees (default 5)"
+    )
+    p.add_argument(
+        "--push",
+        choices=PUSH_DIRECTIONS,
+        default="beam",
+        help="e_depth: push the probe onto the skin along the predicted beam (default, as the paper) or skin normal",
+    )
+    p.add_argument(
+        "--threads",
+        type=non_negative_int,
+        default=1,
+        help="torch intra-op threads during the run (default 1: the same figures on any machine; 0: torch's default)",
+    )
+    p.add_argument(
+        "--no-stratify",
+        action="store_true",
+        help="take the first subjects drawn instead of alternating sex and BMI band",
+    )
     p.set_defaults(func=run)
 
 
@@ -123,12 +189,35 @@ def _command(args: argparse.Namespace, config) -> str:
     import shlex
 
     parts = [
-        "pipg", "bench", "--n", str(config.n_subjects), "--seed", str(config.seed),
-        "--postures", *config.postures, "--modes", *config.modes, "--priors", config.priors, "--preset", config.synth_preset,
-        "--depth-noise", f"{config.depth_noise_scale:g}", "--planes", config.planes,
-        "--compliance-mm", f"{args.compliance_mm:g}", "--compliance-tilt-deg", f"{args.compliance_tilt_deg:g}",
-        "--compliance-spin-deg", f"{args.compliance_spin_deg:g}", "--push", args.push, "--out", args.out,
-    ]  # fmt: skip
+        "pipg",
+        "bench",
+        "--n",
+        str(config.n_subjects),
+        "--seed",
+        str(config.seed),
+        "--postures",
+        *config.postures,
+        "--modes",
+        *config.modes,
+        "--priors",
+        config.priors,
+        "--preset",
+        config.synth_preset,
+        "--depth-noise",
+        f"{config.depth_noise_scale:g}",
+        "--planes",
+        config.planes,
+        "--compliance-mm",
+        f"{args.compliance_mm:g}",
+        "--compliance-tilt-deg",
+        f"{args.compliance_tilt_deg:g}",
+        "--compliance-spin-deg",
+        f"{args.compliance_spin_deg:g}",
+        "--push",
+        args.push,
+        "--out",
+        args.out,
+    ]
     if args.prior_bias is not None:
         parts += ["--prior-bias", args.prior_bias]
     parts += ["--threads", str(config.torch_threads or 0)]
@@ -146,8 +235,12 @@ def _git() -> dict[str, object] | None:
 
     root = Path(__file__).resolve().parents[2]
     try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], check=False, cwd=root, capture_output=True, text=True, timeout=10)
-        status = subprocess.run(["git", "status", "--porcelain"], check=False, cwd=root, capture_output=True, text=True, timeout=10)
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], check=False, cwd=root, capture_output=True, text=True, timeout=10
+        )
+        status = subprocess.run(
+            ["git", "status", "--porcelain"], check=False, cwd=root, capture_output=True, text=True, timeout=10
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     if head.returncode != 0:
@@ -159,12 +252,14 @@ def _throttled(callback, interval_s: float = 0.25):
     """``callback`` called at most every ``interval_s`` unless the stage changes (the cohort reports often)."""
     import time
 
-    last = {"stage": None, "t": 0.0}
+    last_stage: str | None = None
+    last_t = 0.0
 
     def forward(stage: str, fraction: float) -> None:
+        nonlocal last_stage, last_t
         now = time.monotonic()
-        if stage != last["stage"] or now - last["t"] >= interval_s or fraction >= 1.0:
-            last["stage"], last["t"] = stage, now
+        if stage != last_stage or now - last_t >= interval_s or fraction >= 1.0:
+            last_stage, last_t = stage, now
             callback(stage, fraction)
 
     return forward
@@ -210,7 +305,8 @@ def run_real(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from pipeline.benchmark import check_output_dir
-    from pipeline.benchmark.real import real_report_markdown, run_real as score_all, summarize_real, write_real_report
+    from pipeline.benchmark.real import real_report_markdown, summarize_real, write_real_report
+    from pipeline.benchmark.real import run_real as score_all
     from pipeline.benchmark.real_data import RealDataError, development_persons, development_scans, make_case
 
     data = args.data or os.environ.get("PIPG_REAL_DATA")
@@ -223,12 +319,14 @@ def run_real(args: argparse.Namespace) -> int:
     out = check_output_dir(args.out if args.out != DEFAULT_OUT else str(Path(DEFAULT_OUT) / "real"), args.overwrite)
     persons = development_persons(development_scans(data))[: args.limit]
     cases = [make_case(p, v) for p in persons for v in args.variants]
-    print(f"REAL DATA benchmark: {len(persons)} development persons x {len(args.variants)} variants = {len(cases)} cases")
+    print(
+        f"REAL DATA benchmark: {len(persons)} development persons x {len(args.variants)} variants = {len(cases)} cases"
+    )
     t0 = time.perf_counter()
     with tqdm(total=len(cases), desc="bench real", unit="case") as bar:
         scores = score_all(cases, progress=lambda s: bar.update(1))
     path = write_real_report(scores, out)
     print()
-    print(real_report_markdown(summarize_real(scores), [])[: 2000])
+    print(real_report_markdown(summarize_real(scores), [])[:2000])
     print(f"{len(cases)} cases in {time.perf_counter() - t0:.0f} s; wrote {path} and report.json (REAL DATA)")
     return 0

@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import argparse
 
+#: The command's name and its line in ``pipg --help``, which lists it without running :func:`register`.
+NAME = "body"
+HELP = "load a body model and describe it"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("body", help="load a body model and describe it")
+    p = sub.add_parser(NAME, help=HELP)
     p.add_argument("--model", default="anny", help="anny (default) or smplx ($PIPG_SMPLX_DIR)")
     p.add_argument("--out", help="write the rest-pose mesh to this file (.ply, .obj)")
     p.set_defaults(func=run)

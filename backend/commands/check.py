@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import argparse
 
+#: The command's name and its line in ``pipg --help``, which lists it without running :func:`register`.
+NAME = "check"
+HELP = "validate a capture directory or .zip"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("check", help="validate a capture directory or .zip")
+    p = sub.add_parser(NAME, help=HELP)
     p.add_argument("capture")
     p.set_defaults(func=run)
 

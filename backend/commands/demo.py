@@ -14,8 +14,6 @@ the simulated headset print it. Ctrl-C stops everything. Everything is a SIMULAT
 from __future__ import annotations
 
 import argparse
-
-from backend.commands.arg_types import non_negative_int, port, positive_int
 import asyncio
 import contextlib
 import ipaddress
@@ -29,10 +27,18 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 from urllib.parse import urlencode
 
+from backend.commands.arg_types import non_negative_int, port, positive_int
 from backend.exposure import check_exposure
 from pipeline.errors import PipgError
+
+if TYPE_CHECKING:  # imported when the demo starts: the service and the console take seconds to import
+    import uvicorn
+    from fastapi import FastAPI
+
+    from console.server import ConsoleServer
 
 log = logging.getLogger(__name__)
 
@@ -47,30 +53,60 @@ Everything is a SIMULATION.
 DEMO_EXPERT = "demo expert"
 
 
+#: The command's name and its line in ``pipg --help``, which lists it without running :func:`register`.
+NAME = "demo"
+HELP = "service + expert console + simulated headset: open the printed URL"
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     from pipeline.capture import POSTURES
 
-    p = sub.add_parser("demo", help="service + expert console + simulated headset: open the printed URL",
-                       description=DESCRIPTION)  # fmt: skip
+    p = sub.add_parser(NAME, help=HELP, description=DESCRIPTION)
     p.add_argument("--host", default="127.0.0.1", help="address the service listens on (default 127.0.0.1)")
     p.add_argument("--port", type=port, default=8000, help="the service's port (default 8000; 0: any free port)")
-    p.add_argument("--viser-port", type=port, default=8081,
-                   help="the 3D console's port on 127.0.0.1, reached through the service (default 8081; busy: the next "
-                        "free one)")  # fmt: skip
+    p.add_argument(
+        "--viser-port",
+        type=port,
+        default=8081,
+        help="the 3D console's port on 127.0.0.1, reached through the service (default 8081; busy: the next free one)",
+    )
     p.add_argument("--posture", choices=POSTURES, default="supine", help="the synthetic patient's posture")
     p.add_argument("--seed", type=non_negative_int, default=0, help="the same seed gives the same patient")
-    p.add_argument("--preset", choices=("small", "default"), default="small",
-                   help="simulator preset (default small: quicker capture and registration)")  # fmt: skip
-    p.add_argument("--data-dir", default=None, help="where the service stores the session (default: a temporary directory)")
-    p.add_argument("--loopback", action="store_true", default=None,
-                   help="WebRTC over 127.0.0.1 (automatic where loopback is the only interface)")  # fmt: skip
-    p.add_argument("--exit-after-approvals", type=positive_int, default=None, metavar="N",
-                   help="stop once the headset has received N approved targets (scripted runs)")  # fmt: skip
-    p.add_argument("--insecure-open-sessions", action="store_true",
-                   help="listen on a non-loopback --host: the demo's service has no operator token, so anyone who "
-                        "reaches it may create sessions")  # fmt: skip
-    p.add_argument("--timeout", type=float, default=None, metavar="S",
-                   help="stop after S seconds (exit status 1 if --exit-after-approvals was not reached)")  # fmt: skip
+    p.add_argument(
+        "--preset",
+        choices=("small", "default"),
+        default="small",
+        help="simulator preset (default small: quicker capture and registration)",
+    )
+    p.add_argument(
+        "--data-dir", default=None, help="where the service stores the session (default: a temporary directory)"
+    )
+    p.add_argument(
+        "--loopback",
+        action="store_true",
+        default=None,
+        help="WebRTC over 127.0.0.1 (automatic where loopback is the only interface)",
+    )
+    p.add_argument(
+        "--exit-after-approvals",
+        type=positive_int,
+        default=None,
+        metavar="N",
+        help="stop once the headset has received N approved targets (scripted runs)",
+    )
+    p.add_argument(
+        "--insecure-open-sessions",
+        action="store_true",
+        help="listen on a non-loopback --host: the demo's service has no operator token, so anyone who "
+        "reaches it may create sessions",
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S seconds (exit status 1 if --exit-after-approvals was not reached)",
+    )
     p.set_defaults(func=run)
 
 
@@ -140,11 +176,11 @@ class Demo:
         self.loopback = config.loopback if config.loopback is not None else only_loopback()
         self._tmp: Path | None = None
         self.data_dir = config.data_dir
-        self.server = None
-        self.app = None
+        self.server: uvicorn.Server | None = None
+        self.app: FastAPI | None = None
         self.base_url = ""
         self.session_id = self.expert_token = self.headset_token = self.session_expert_token = ""
-        self.console = None
+        self.console: ConsoleServer | None = None
         self.headset_lines: list[str] = []
         self.headset_error: BaseException | None = None
         self._server_thread: threading.Thread | None = None
@@ -187,9 +223,14 @@ class Demo:
         # uvicorn installs no signal handlers outside the main thread: Ctrl-C stays ours.
         # No per-message deflate: the scene's websocket relays viser's messages (megabytes of points and meshes,
         # which compress poorly), and viser itself turns compression off for that reason.
-        self.server = uvicorn.Server(uvicorn.Config(self.app, log_level="warning", lifespan="on", timeout_graceful_shutdown=3,
-                                                    ws_per_message_deflate=False))  # fmt: skip
-        self._server_thread = threading.Thread(target=self.server.run, kwargs={"sockets": [sock]}, name="pipg-service", daemon=True)
+        self.server = uvicorn.Server(
+            uvicorn.Config(
+                self.app, log_level="warning", lifespan="on", timeout_graceful_shutdown=3, ws_per_message_deflate=False
+            )
+        )
+        self._server_thread = threading.Thread(
+            target=self.server.run, kwargs={"sockets": [sock]}, name="pipg-service", daemon=True
+        )
         self._server_thread.start()
         deadline = time.monotonic() + 30
         while not self.server.started:
@@ -219,17 +260,28 @@ class Demo:
 
         client = BackendClient(self.base_url, self.session_id, self.expert_token)
         # Loopback only, whatever --host says: the page reaches the scene through the service.
+        if self.app is None:
+            raise PipgError("the PIPG service is not running")
         self.console = ConsoleServer(client, host="127.0.0.1", port=self.config.viser_port).start()
         self.app.state.scenes.register(self.session_id, self.console.port, self.console.host)
-        self.say(f"3D console (viser) on {self.console.url()} (loopback only: the page reaches it through the service, "
-                 "with the expert's credential)")
+        self.say(
+            f"3D console (viser) on {self.console.url()} (loopback only: the page reaches it through the service, "
+            "with the expert's credential)"
+        )
 
     def _start_headset(self) -> None:
         from backend.headset_sim import HeadsetSimConfig, run_headset
 
-        hs = HeadsetSimConfig(server=self.base_url, session_id=self.session_id, token=self.headset_token,
-                              posture=self.config.posture, seed=self.config.seed, preset=self.config.preset,
-                              loopback=self.loopback, fps=self.config.headset_fps)  # fmt: skip
+        hs = HeadsetSimConfig(
+            server=self.base_url,
+            session_id=self.session_id,
+            token=self.headset_token,
+            posture=self.config.posture,
+            seed=self.config.seed,
+            preset=self.config.preset,
+            loopback=self.loopback,
+            fps=self.config.headset_fps,
+        )
         ready = threading.Event()
 
         def line(text: str) -> None:
@@ -285,6 +337,8 @@ class Demo:
 
     def approvals_received(self) -> int:
         """Approvals the headset acknowledged (from the session's audit log)."""
+        if self.console is None:
+            raise PipgError("the demo is not running")
         return sum(1 for e in self.console.client.audit() if e.action == "approval_acked")
 
     # ------------------------------------------------------------------ stop
@@ -338,9 +392,16 @@ def run(args: argparse.Namespace) -> int:
     if args.exit_after_approvals is not None and args.exit_after_approvals < 1:
         raise PipgError("--exit-after-approvals must be at least 1")
     check_exposure(args.host, None, args.insecure_open_sessions)  # the demo's service has no operator token
-    config = DemoConfig(host=args.host, port=args.port, viser_port=args.viser_port, posture=args.posture, seed=args.seed,
-                        preset=args.preset, data_dir=Path(args.data_dir) if args.data_dir else None,
-                        loopback=args.loopback)  # fmt: skip
+    config = DemoConfig(
+        host=args.host,
+        port=args.port,
+        viser_port=args.viser_port,
+        posture=args.posture,
+        seed=args.seed,
+        preset=args.preset,
+        data_dir=Path(args.data_dir) if args.data_dir else None,
+        loopback=args.loopback,
+    )
 
     def out(line: str) -> None:
         print(line, flush=True)
@@ -353,7 +414,8 @@ def run(args: argparse.Namespace) -> int:
         demo.start()
         wait = 600.0 if deadline is None else max(1.0, deadline - time.monotonic())
         rid = demo.wait_for_registration(wait)
-        n = len(demo.console.scene.targets)
+        console = demo.console
+        n = len(console.scene.targets) if console is not None and console.scene is not None else 0
         demo.say(f"registration {rid[:8]} ready: {n} probe targets proposed")
         out("")
         out("Open the expert console:")
@@ -369,7 +431,10 @@ def run(args: argparse.Namespace) -> int:
                 raise PipgError(f"the simulated headset stopped: {demo.headset_error}")
             time.sleep(0.5)
         if args.exit_after_approvals is not None:
-            print(f"error: timed out after {args.timeout:g} s before {args.exit_after_approvals} approval(s)", file=sys.stderr)
+            print(
+                f"error: timed out after {args.timeout:g} s before {args.exit_after_approvals} approval(s)",
+                file=sys.stderr,
+            )
             return 1
         demo.say("time is up; stopping")
         return 0

@@ -15,11 +15,18 @@ It is the protocol's executable documentation (docs/protocol.md).
 """
 
 
+#: The command's name and its line in ``pipg --help``, which lists it without running :func:`register`.
+NAME = "headset-sim"
+HELP = "run a simulated headset against a PIPG service"
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     from pipeline.capture import POSTURES
 
-    p = sub.add_parser("headset-sim", help="run a simulated headset against a PIPG service", description=DESCRIPTION)
-    p.add_argument("--server", default="http://127.0.0.1:8000", help="the service's base URL (default http://127.0.0.1:8000)")
+    p = sub.add_parser(NAME, help=HELP, description=DESCRIPTION)
+    p.add_argument(
+        "--server", default="http://127.0.0.1:8000", help="the service's base URL (default http://127.0.0.1:8000)"
+    )
     p.add_argument("--session", default=None, help="session id (with --token)")
     p.add_argument("--token", default=None, help="the session's headset token")
     p.add_argument("--create", action="store_true", help="create a session and print its id and both tokens")
@@ -27,10 +34,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--posture", choices=POSTURES, default="supine", help="the simulated patient's posture")
     p.add_argument("--seed", type=non_negative_int, default=0, help="the same seed gives the same patient and capture")
     p.add_argument("--preset", choices=("small", "default"), default="default", help="simulator preset (small: fast)")
-    p.add_argument("--loopback", action="store_true",
-                   help="offer 127.0.0.1 ICE candidates (for a server on this machine run with --webrtc-loopback)")  # fmt: skip
-    p.add_argument("--exit-after-approvals", type=positive_int, default=None, metavar="N",
-                   help="exit after N distinct approved targets (default: run until Ctrl-C)")  # fmt: skip
+    p.add_argument(
+        "--loopback",
+        action="store_true",
+        help="offer 127.0.0.1 ICE candidates (for a server on this machine run with --webrtc-loopback)",
+    )
+    p.add_argument(
+        "--exit-after-approvals",
+        type=positive_int,
+        default=None,
+        metavar="N",
+        help="exit after N distinct approved targets (default: run until Ctrl-C)",
+    )
     p.add_argument("--no-register", action="store_true", help="do not request the registration (the expert will)")
     p.add_argument("--fps", type=float, default=10.0, help="frame rate of both video tracks (default 10)")
     p.set_defaults(func=run)

@@ -42,16 +42,23 @@ def _positive_float(text: str) -> float:
     return value
 
 
+#: The command's name and its line in ``pipg --help``, which lists it without running :func:`register`.
+NAME = "import"
+HELP = "make a capture from a real scan (point-cloud file or RGB-D sequence)"
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     from pipeline.io import DEFAULT_MAX_FRAMES, DEFAULT_VOXEL_M, UNITS, UP_AXES
     from pipeline.postures import POSTURES
 
-    p = sub.add_parser("import", help="make a capture from a real scan (point-cloud file or RGB-D sequence)")
+    p = sub.add_parser(NAME, help=HELP)
     kinds = p.add_subparsers(dest="source", required=True, metavar="SOURCE")
 
     def common(q: argparse.ArgumentParser) -> None:
         q.add_argument("--out", required=True, help="output capture directory, or a path ending in .zip")
-        q.add_argument("--up", choices=UP_AXES, default="+z", help=f"the input's axis that points up, made W's +z ({_NEGATIVE})")
+        q.add_argument(
+            "--up", choices=UP_AXES, default="+z", help=f"the input's axis that points up, made W's +z ({_NEGATIVE})"
+        )
         q.add_argument("--posture-hint", choices=POSTURES, help="the patient's posture, if known")
         q.add_argument("--overwrite", action="store_true", help="replace an existing capture at --out")
 
@@ -60,20 +67,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     common(c)
     c.add_argument("--units", choices=tuple(UNITS), default="m", help="the file's length unit")
     c.add_argument(
-        "--sensor-origin", type=_numbers(3, "X,Y,Z"), metavar="X,Y,Z",
+        "--sensor-origin",
+        type=_numbers(3, "X,Y,Z"),
+        metavar="X,Y,Z",
         help="where the scanner stood, in the file's frame and units (0,0,0 for a depth frame in its camera frame; "
         "--sensor-origin=-1,0,0 for a negative first value)",
-    )  # fmt: skip
+    )
     c.set_defaults(func=run_cloud)
 
     r = kinds.add_parser("rgbd", help="a recorded RGB-D sequence: TUM RGB-D or the plain layout of docs/import.md")
     r.add_argument("dir")
     common(r)
     r.add_argument("--views", type=positive_int, default=8, help="colour frames kept as views, spread around the scene")
-    r.add_argument("--voxel", type=_positive_float, default=DEFAULT_VOXEL_M, help="voxel edge of the fused cloud, metres")
+    r.add_argument(
+        "--voxel", type=_positive_float, default=DEFAULT_VOXEL_M, help="voxel edge of the fused cloud, metres"
+    )
     r.add_argument("--max-depth", type=_positive_float, metavar="M", help="ignore depth beyond M metres")
-    r.add_argument("--max-frames", type=positive_int, default=DEFAULT_MAX_FRAMES, help="fuse at most this many depth frames")
-    r.add_argument("--intrinsics", type=_numbers(4, "fx,fy,cx,cy"), metavar="FX,FY,CX,CY", help="override the camera intrinsics")
+    r.add_argument(
+        "--max-frames", type=positive_int, default=DEFAULT_MAX_FRAMES, help="fuse at most this many depth frames"
+    )
+    r.add_argument(
+        "--intrinsics", type=_numbers(4, "fx,fy,cx,cy"), metavar="FX,FY,CX,CY", help="override the camera intrinsics"
+    )
     r.set_defaults(func=run_rgbd)
 
 
@@ -86,9 +101,13 @@ def run_cloud(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     with ProgressBar(f"importing {Path(args.file).name}") as bar:
         capture = import_cloud(
-            args.file, up=args.up, units=args.units, sensor_origin=args.sensor_origin,
-            posture_hint=args.posture_hint, progress=bar,
-        )  # fmt: skip
+            args.file,
+            up=args.up,
+            units=args.units,
+            sensor_origin=args.sensor_origin,
+            posture_hint=args.posture_hint,
+            progress=bar,
+        )
     path = save_capture(capture, args.out, overwrite=args.overwrite)
     pc = capture.pointcloud
     print(
@@ -109,9 +128,16 @@ def run_rgbd(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     with ProgressBar(f"importing {Path(args.dir).name}") as bar:
         capture = import_rgbd(
-            args.dir, n_views=args.views, voxel=args.voxel, max_depth=args.max_depth, max_frames=args.max_frames,
-            up=args.up, intrinsics=args.intrinsics, posture_hint=args.posture_hint, progress=bar,
-        )  # fmt: skip
+            args.dir,
+            n_views=args.views,
+            voxel=args.voxel,
+            max_depth=args.max_depth,
+            max_frames=args.max_frames,
+            up=args.up,
+            intrinsics=args.intrinsics,
+            posture_hint=args.posture_hint,
+            progress=bar,
+        )
     path = save_capture(capture, args.out, overwrite=args.overwrite)
     m = capture.metadata
     skipped = f", {m['frames_skipped']} skipped (no colour or pose within 20 ms)" if m["frames_skipped"] else ""

@@ -13,7 +13,9 @@ class ProgressBar:
 
     def __init__(self, title: str):
         self._title = title
-        self._bar = tqdm(total=1000, desc=title, bar_format="{desc} {percentage:3.0f}%|{bar}| [{elapsed}]", file=sys.stderr)
+        self._bar = tqdm(
+            total=1000, desc=title, bar_format="{desc} {percentage:3.0f}%|{bar}| [{elapsed}]", file=sys.stderr
+        )
 
     def __call__(self, stage: str, fraction: float) -> None:
         self._bar.set_description_str(f"{self._title} · {stage:<12}", refresh=False)
@@ -23,5 +25,7 @@ class ProgressBar:
     def __enter__(self) -> ProgressBar:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self._bar.close()

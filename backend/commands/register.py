@@ -6,24 +6,33 @@ import argparse
 
 from backend.commands.arg_types import non_negative_int
 
+#: The command's name and its line in ``pipg --help``, which lists it without running :func:`register`.
+NAME = "register"
+HELP = "register a capture: fitted body, skeleton and probe targets"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from pipeline.spec import MODES
 
-    p = sub.add_parser("register", help="register a capture: fitted body, skeleton and probe targets")
+    p = sub.add_parser(NAME, help=HELP)
     p.add_argument("capture", help="capture directory or .zip")
     p.add_argument("--out", required=True, help="result directory to write")
     p.add_argument("--mode", choices=MODES, default="full", help="the paper's ablation configurations (default: full)")
     p.add_argument("--priors", default="auto", help="auto (default), capture or pointcloud")
     p.add_argument("--body-model", default="anny", help="anny (default) or smplx")
     p.add_argument("--smplx-dir", default=None, help="folder of the SMPL-X model files (default: $PIPG_SMPLX_DIR)")
-    p.add_argument("--preset", default="paper", help="which planes each posture offers: paper (default), reachable, all")
+    p.add_argument(
+        "--preset", default="paper", help="which planes each posture offers: paper (default), reachable, all"
+    )
     p.add_argument("--evaluate", action="store_true", help="score against the capture's gt/ (simulated captures only)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing result at --out")
     p.add_argument(
-        "--threads", type=non_negative_int, default=1,
-        help="torch intra-op threads (default 1: on a busy 2-core machine more threads are far slower; 0: torch's default)",
-    )  # fmt: skip
+        "--threads",
+        type=non_negative_int,
+        default=1,
+        help="torch intra-op threads (default 1: on a busy 2-core machine more threads are far slower; "
+        "0: torch's default)",
+    )
     p.set_defaults(func=run)
 
 
@@ -33,15 +42,21 @@ def run(args: argparse.Namespace) -> int:
     from backend.commands.progress_bar import ProgressBar
     from pipeline.capture import load_capture
     from pipeline.errors import PipgError
-    from pipeline.registration import RegistrationConfig
-    from pipeline.registration import register as run_registration
 
     out = Path(args.out)
     if out.exists() and any(out.iterdir()) and not args.overwrite:
         raise PipgError(f"{out} already exists (pass --overwrite to replace it)")
     capture = load_capture(args.capture)
+    # Only now the registration (torch: seconds of imports), so that bad input is refused at once.
+    from pipeline.registration import RegistrationConfig
+    from pipeline.registration import register as run_registration
+
     config = RegistrationConfig(
-        mode=args.mode, priors=args.priors, body_model=args.body_model, smplx_dir=args.smplx_dir, guidance_preset=args.preset
+        mode=args.mode,
+        priors=args.priors,
+        body_model=args.body_model,
+        smplx_dir=args.smplx_dir,
+        guidance_preset=args.preset,
     )
     if args.threads:
         import torch
@@ -83,5 +98,8 @@ def _evaluate(capture_path: str, result) -> None:
     from pipeline.registration.evaluation import torso_surface_distance
 
     with np.load(io.BytesIO(read_ground_truth(capture_path, "body.npz"))) as z:
-        truth = PosedBody(z["vertices"].astype(float), z["faces"].astype(np.int64), z["part_labels"], z["joints"].astype(float))
-    print(f"  torso surface distance to ground truth: {torso_surface_distance(result.body, truth) * 1000:.1f} mm (simulation)")
+        truth = PosedBody(
+            z["vertices"].astype(float), z["faces"].astype(np.int64), z["part_labels"], z["joints"].astype(float)
+        )
+    distance_mm = torso_surface_distance(result.body, truth) * 1000
+    print(f"  torso surface distance to ground truth: {distance_mm:.1f} mm (simulation)")

@@ -9,17 +9,21 @@ network where that is acceptable.
 from __future__ import annotations
 
 import argparse
-
-from backend.commands.arg_types import port, positive_int
 import logging
 
+from backend.commands.arg_types import port, positive_int
 from backend.exposure import check_exposure
 
 log = logging.getLogger(__name__)
 
 
+#: The command's name and its line in ``pipg --help``, which lists it without running :func:`register`.
+NAME = "serve"
+HELP = "run the service (HTTP API, WebRTC headset link, jobs)"
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("serve", help="run the service (HTTP API, WebRTC headset link, jobs)")
+    p = sub.add_parser(NAME, help=HELP)
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=port, default=8000, help="TCP port (default 8000)")
     p.add_argument("--data-dir", default=None, help="where sessions are stored (default $PIPG_DATA_DIR or ./pipg-data)")

@@ -34,30 +34,57 @@ def _angle(text: str) -> float:
     return value
 
 
+#: The command's name and its line in ``pipg --help``, which lists it without running :func:`register`.
+NAME = "synth"
+HELP = "simulate a capture of a synthetic patient (labelled as simulation)"
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     from pipeline.capture import POSTURES
     from pipeline.synthetic.headset import VIEW_MODES, VIEW_SIDES
 
-    p = sub.add_parser("synth", help="simulate a capture of a synthetic patient (labelled as simulation)")
-    p.add_argument("--posture", choices=POSTURES, default="supine",
-                   help="seated: on a chair beside the bed; standing: on the floor beside it")  # fmt: skip
+    p = sub.add_parser(NAME, help=HELP)
+    p.add_argument(
+        "--posture",
+        choices=POSTURES,
+        default="supine",
+        help="seated: on a chair beside the bed; standing: on the floor beside it",
+    )
     p.add_argument("--seed", type=non_negative_int, default=0, help="the same seed gives the same patient and capture")
     p.add_argument("--out", required=True, help="output capture directory, or a path ending in .zip")
     p.add_argument("--preset", default="default", help="default (640x480, ~150k points) or small (fast)")
     p.add_argument("--no-priors", action="store_true", help="leave out the simulated mesh-recovery priors")
     p.add_argument("--overwrite", action="store_true", help="replace an existing capture at --out")
     scene = p.add_argument_group("harder scenes (docs/simulator.md)")
-    scene.add_argument("--views", choices=VIEW_MODES, default="headset",
-                       help="headset: 8 views on a 140° arc (default); one-sided: the same on a 100° arc; "
-                            "tripod: one depth+RGB camera 2-3 m away")  # fmt: skip
-    scene.add_argument("--view-side", choices=VIEW_SIDES, default="front",
-                       help="front: the side the chest faces (default); back: the other side")  # fmt: skip
-    scene.add_argument("--clutter", type=_clutter, default=(), metavar="none|all|ITEM,...",
-                       help="table, chair, monitor, person (a bystander), blanket (over the legs); default none")  # fmt: skip
+    scene.add_argument(
+        "--views",
+        choices=VIEW_MODES,
+        default="headset",
+        help="headset: 8 views on a 140° arc (default); one-sided: the same on a 100° arc; "
+        "tripod: one depth+RGB camera 2-3 m away",
+    )
+    scene.add_argument(
+        "--view-side",
+        choices=VIEW_SIDES,
+        default="front",
+        help="front: the side the chest faces (default); back: the other side",
+    )
+    scene.add_argument(
+        "--clutter",
+        type=_clutter,
+        default=(),
+        metavar="none|all|ITEM,...",
+        help="table, chair, monitor, person (a bystander), blanket (over the legs); default none",
+    )
     scene.add_argument("--no-bed", action="store_true", help="seated or standing: leave the empty bed out of the room")
-    scene.add_argument("--trunk-angle", type=_angle, default=None, metavar="DEG",
-                       help="semi_recumbent: the trunk's elevation, the bed's back section raised under it "
-                            "(default: drawn from 30-60°)")  # fmt: skip
+    scene.add_argument(
+        "--trunk-angle",
+        type=_angle,
+        default=None,
+        metavar="DEG",
+        help="semi_recumbent: the trunk's elevation, the bed's back section raised under it "
+        "(default: drawn from 30-60°)",
+    )
     p.set_defaults(func=run)
 
 
@@ -82,9 +109,10 @@ def synth_config(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
     from backend.commands.progress_bar import ProgressBar
     from pipeline.capture import check_destination
+
+    check_destination(args.out, overwrite=args.overwrite)  # before the simulation, and its seconds of imports
     from pipeline.synthetic.generate import synthesize, write_case
 
-    check_destination(args.out, overwrite=args.overwrite)  # before the simulation, not after it
     config = synth_config(args)
     t0 = time.perf_counter()
     with ProgressBar(f"simulating {args.posture} (seed {args.seed})") as bar:

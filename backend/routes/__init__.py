@@ -21,14 +21,17 @@ from starlette.responses import Response
 from backend.auth import client_name
 from backend.schemas import ErrorResponse, UnprocessableResponse
 
+#: A route's ``responses``: extra OpenAPI documentation, per status code, as FastAPI's routes take it.
+Responses = dict[int | str, dict[str, Any]]
+
 #: OpenAPI documentation of the errors every authenticated endpoint can answer.
-AUTH_ERRORS = {
+AUTH_ERRORS: Responses = {
     401: {"model": ErrorResponse, "description": "missing or unknown bearer token"},
     403: {"model": ErrorResponse, "description": "a token of another session, or of the wrong role"},
 }
 
 #: A write on a full disk (:class:`backend.storage.StorageFull`).
-DISK_FULL = {507: {"model": ErrorResponse, "description": "the server's disk is full: nothing was stored"}}
+DISK_FULL: Responses = {507: {"model": ErrorResponse, "description": "the server's disk is full: nothing was stored"}}
 
 #: Marks a dependency that authenticates without a bearer-token scheme (so that the OpenAPI
 #: schema does not mark its route as needing a token), e.g. the optional operator token.
@@ -58,10 +61,16 @@ def _early(d: Dependant) -> bool:
 
 
 async def _run_early(d: Dependant, request: Request) -> None:
-    kwargs: dict[str, Any] = {s.name: await s.call(request) for s in d.dependencies if s.name}
+    kwargs: dict[str, Any] = {}
+    for s in d.dependencies:
+        if s.name:
+            if s.call is None:
+                raise TypeError("an early dependency has no callable")  # _early admits only security schemes
+            kwargs[s.name] = await s.call(request)
     if d.request_param_name:
         kwargs[d.request_param_name] = request
-    assert d.call is not None
+    if d.call is None:
+        raise TypeError("an early dependency has no callable")  # FastAPI gives every dependency one
     if inspect.iscoroutinefunction(d.call):
         await d.call(**kwargs)
     else:

@@ -52,18 +52,29 @@ _BODY = {
         413: {"model": ErrorResponse},
         415: {"model": ErrorResponse},
         422: {"model": ErrorResponse},
-        503: {"model": ErrorResponse, "description": "too many uploads at once; retry after `Retry-After` seconds",
-              "headers": {"Retry-After": {"description": "seconds", "schema": {"type": "integer"}}}},
+        503: {
+            "model": ErrorResponse,
+            "description": "too many uploads at once; retry after `Retry-After` seconds",
+            "headers": {"Retry-After": {"description": "seconds", "schema": {"type": "integer"}}},
+        },
         **DISK_FULL,
     },
 )
 async def upload_capture(
-    session_id: str, request: Request, who: Principal = Depends(require_role("headset")),
+    session_id: str,
+    request: Request,
+    who: Principal = Depends(require_role("headset")),
     ctx: AppContext = Depends(get_context),
-) -> CaptureCreated:  # fmt: skip
-    rec = await receive_capture(request, ctx.storage, session_id, ctx.settings.max_upload_bytes,
-                                ctx.settings.capture_limits, read_timeout_s=ctx.settings.upload_read_timeout_s,
-                                slots=request.app.state.upload_slots)
+) -> CaptureCreated:
+    rec = await receive_capture(
+        request,
+        ctx.storage,
+        session_id,
+        ctx.settings.max_upload_bytes,
+        ctx.settings.capture_limits,
+        read_timeout_s=ctx.settings.upload_read_timeout_s,
+        slots=request.app.state.upload_slots,
+    )
     return CaptureCreated(capture_id=rec.id, capture=CaptureInfo.of(rec))
 
 
@@ -72,13 +83,18 @@ async def upload_capture(
     response_class=FileResponse,
     summary="Download a capture (.zip)",
     description="The capture .zip exactly as uploaded (its `sha256` is in the session's `captures`).",
-    responses={200: {"content": {"application/zip": {}}, "description": "the capture .zip"}, **AUTH_ERRORS,
-               404: {"model": ErrorResponse}},  # fmt: skip
+    responses={
+        200: {"content": {"application/zip": {}}, "description": "the capture .zip"},
+        **AUTH_ERRORS,
+        404: {"model": ErrorResponse},
+    },
 )
 async def download_capture(
-    session_id: str, capture_id: str, who: Principal = Depends(require_role("any")),
+    session_id: str,
+    capture_id: str,
+    who: Principal = Depends(require_role("any")),
     ctx: AppContext = Depends(get_context),
-) -> FileResponse:  # fmt: skip
+) -> FileResponse:
     rec = ctx.storage.get_capture(capture_id)
     if rec is None or rec.session_id != session_id:
         raise HTTPException(404, f"no capture {capture_id} in this session")

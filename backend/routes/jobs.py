@@ -44,19 +44,29 @@ def _job(ctx: AppContext, job_id: str) -> JobInfo:
         "priors: not `priors: pointcloud`, nor a capture without priors; `priors: capture` needs a capture with "
         "some), 503 no pipeline in this build."
     ),
-    responses={**AUTH_ERRORS, 404: {"model": ErrorResponse}, 409: {"model": ErrorResponse},
-               422: {"model": ErrorResponse, "description": "a bad option, or options this capture cannot satisfy"},
-               503: {"model": ErrorResponse}, **DISK_FULL},  # fmt: skip
+    responses={
+        **AUTH_ERRORS,
+        404: {"model": ErrorResponse},
+        409: {"model": ErrorResponse},
+        422: {"model": ErrorResponse, "description": "a bad option, or options this capture cannot satisfy"},
+        503: {"model": ErrorResponse},
+        **DISK_FULL,
+    },
 )
 async def start_registration(
-    session_id: str, body: RegistrationRequest | None = Body(None), who: Principal = Depends(require_role("any")),
-    client: str | None = Depends(client_name), ctx: AppContext = Depends(get_context),
-) -> JobInfo:  # fmt: skip
+    session_id: str,
+    body: RegistrationRequest | None = Body(None),
+    who: Principal = Depends(require_role("any")),
+    client: str | None = Depends(client_name),
+    ctx: AppContext = Depends(get_context),
+) -> JobInfo:
     body = body or RegistrationRequest()
     options = RegistrationOptions(mode=body.mode, priors=body.priors, preset=body.preset)
     try:
         await run_in_threadpool(ctx.registrations.resolve)  # the pipeline's import must not block the loop
-        rec = ctx.registrations.start(session_id, body.capture_id, options, requested_by=who.actor(client), client=client)
+        rec = ctx.registrations.start(
+            session_id, body.capture_id, options, requested_by=who.actor(client), client=client
+        )
     except RegistrationRequestError as e:
         raise HTTPException(e.status, str(e)) from None
     except RegistrationUnavailable as e:
@@ -70,7 +80,9 @@ async def start_registration(
     summary="A job's state and progress",
     responses={**AUTH_ERRORS, 404: {"model": ErrorResponse}},
 )
-async def get_job(job_id: str, who: Principal = Depends(require_role("any")), ctx: AppContext = Depends(get_context)) -> JobInfo:
+async def get_job(
+    job_id: str, who: Principal = Depends(require_role("any")), ctx: AppContext = Depends(get_context)
+) -> JobInfo:
     return _job(ctx, job_id)
 
 
@@ -85,7 +97,9 @@ async def get_job(job_id: str, who: Principal = Depends(require_role("any")), ct
     response_class=StreamingResponse,
     responses={200: {"content": {"text/event-stream": {}}}, **AUTH_ERRORS, 404: {"model": ErrorResponse}},
 )
-async def job_events(job_id: str, who: Principal = Depends(require_role("any")), ctx: AppContext = Depends(get_context)):
+async def job_events(
+    job_id: str, who: Principal = Depends(require_role("any")), ctx: AppContext = Depends(get_context)
+):
     _job(ctx, job_id)
 
     async def events() -> AsyncIterator[str]:
@@ -114,7 +128,9 @@ async def job_events(job_id: str, who: Principal = Depends(require_role("any")),
     ),
     responses={**AUTH_ERRORS, 404: {"model": ErrorResponse}},
 )
-async def cancel_job(job_id: str, who: Principal = Depends(require_role("any")), ctx: AppContext = Depends(get_context)) -> JobInfo:
+async def cancel_job(
+    job_id: str, who: Principal = Depends(require_role("any")), ctx: AppContext = Depends(get_context)
+) -> JobInfo:
     try:
         return JobInfo.of(ctx.jobs.cancel(job_id))
     except JobNotFound:

@@ -32,7 +32,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake
 from websockets.typing import Subprotocol
 
 from backend.auth import Principal, require_role
-from backend.routes import AUTH_ERRORS, ApiRoute
+from backend.routes import AUTH_ERRORS, ApiRoute, Responses
 from backend.scenes import SceneEndpoint, SceneRegistry, SceneTickets, TicketRefused
 from backend.schemas import ErrorResponse, SceneTicket
 
@@ -40,7 +40,9 @@ log = logging.getLogger(__name__)
 
 router = APIRouter(tags=["scene"], route_class=ApiRoute)
 
-_NO_SCENE = {404: {"model": ErrorResponse, "description": "this session has no 3D scene (its console is not running)"}}
+_NO_SCENE: Responses = {
+    404: {"model": ErrorResponse, "description": "this session has no 3D scene (its console is not running)"}
+}
 #: Headers of viser's answer passed on to the browser.
 _PASSED_HEADERS = ("content-type", "content-encoding")
 #: Close codes (RFC 6455): the credential was refused; the scene's server is unavailable.
@@ -62,7 +64,9 @@ Tickets = Annotated[SceneTickets, Depends(scene_tickets)]
 def _endpoint(registry: SceneRegistry, session_id: str) -> SceneEndpoint:
     endpoint = registry.get(session_id)
     if endpoint is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"session {session_id} has no 3D scene (its console is not running)")
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND, f"session {session_id} has no 3D scene (its console is not running)"
+        )
     return endpoint
 
 
@@ -91,8 +95,12 @@ async def issue_ticket(
 ) -> SceneTicket:
     _endpoint(registry, session_id)
     ticket = tickets.issue(session_id)
-    return SceneTicket(ticket=ticket, expires_in_s=tickets.ttl_s, client=client_path(session_id),
-                       websocket=f"{websocket_path(session_id)}?ticket={quote(ticket)}")  # fmt: skip
+    return SceneTicket(
+        ticket=ticket,
+        expires_in_s=tickets.ttl_s,
+        client=client_path(session_id),
+        websocket=f"{websocket_path(session_id)}?ticket={quote(ticket)}",
+    )
 
 
 @router.get(
@@ -132,9 +140,12 @@ async def client_asset(session_id: str, asset: str, request: Request, registry: 
 
 @router.websocket("/api/sessions/{session_id}/scene/ws")
 async def scene_websocket(
-    websocket: WebSocket, session_id: str, registry: Registry, tickets: Tickets,
+    websocket: WebSocket,
+    session_id: str,
+    registry: Registry,
+    tickets: Tickets,
     ticket: Annotated[str | None, Query(description="a ticket from POST .../scene/tickets")] = None,
-) -> None:  # fmt: skip
+) -> None:
     """The scene's websocket, relayed to the session's viser server once its ticket is spent.
 
     A refused ticket is answered by accepting and closing at once with 1008 (policy violation)
@@ -149,11 +160,14 @@ async def scene_websocket(
         return
     endpoint = registry.get(session_id)
     if endpoint is None:
-        await _refuse(websocket, offered, UPSTREAM_UNAVAILABLE, "this session has no 3D scene (its console is not running)")
+        await _refuse(
+            websocket, offered, UPSTREAM_UNAVAILABLE, "this session has no 3D scene (its console is not running)"
+        )
         return
     try:
-        upstream = await connect(endpoint.ws_url, subprotocols=offered or None, proxy=None,
-                                 compression=None, max_size=None, open_timeout=10)  # fmt: skip
+        upstream = await connect(
+            endpoint.ws_url, subprotocols=offered or None, proxy=None, compression=None, max_size=None, open_timeout=10
+        )
     except (OSError, TimeoutError, InvalidHandshake) as e:
         log.warning("3D scene of session %s: cannot reach viser (%s)", session_id, e)
         await _refuse(websocket, offered, UPSTREAM_UNAVAILABLE, "the session's 3D console does not answer")

@@ -4,7 +4,7 @@ the records of deleted sessions (operator)."""
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Body, Depends, HTTPException, Query, Request, Response
 from fastapi.security.utils import get_authorization_scheme_param
@@ -56,10 +56,18 @@ def operator_if_configured(request: Request) -> None:
     check_operator(request.app.state.settings.operator_token, token if scheme.lower() == "bearer" else None)
 
 
-_OPERATOR_TOKEN_ERRORS = {
-    401: {"model": ErrorResponse, "description": "no operator token, on a server that has one"},
-    403: {"model": ErrorResponse, "description": "a wrong operator token"},
-}
+def _operator_errors(missing: str, wrong: str) -> dict[int | str, dict[str, Any]]:
+    """The documented 401 (``missing``: no token) and 403 (``wrong``: not the operator's) of an operator route."""
+    return {401: {"model": ErrorResponse, "description": missing}, 403: {"model": ErrorResponse, "description": wrong}}
+
+
+_OPERATOR_TOKEN_ERRORS = _operator_errors("no operator token, on a server that has one", "a wrong operator token")
+
+
+def _fresh_token() -> tuple[str, str]:
+    """A new bearer token and its SHA-256 digest: the caller shows the token once and stores only the digest."""
+    token = new_token()
+    return token, token_digest(token)
 
 
 @router.post(
@@ -80,9 +88,13 @@ async def create_session(
     _operator: None = Depends(operator_if_configured),
     ctx: AppContext = Depends(get_context),
 ) -> SessionCreated:
-    headset, expert = new_token(), new_token()
-    rec = ctx.storage.create_session(token_digest(headset), token_digest(expert), body.label if body else None,
-                                     created_by=Actor(OPERATOR.role, OPERATOR.name, client))  # fmt: skip
+    (headset, headset_digest), (expert, expert_digest) = _fresh_token(), _fresh_token()
+    rec = ctx.storage.create_session(
+        headset_digest,
+        expert_digest,
+        body.label if body else None,
+        created_by=Actor(OPERATOR.role, OPERATOR.name, client),
+    )
     return SessionCreated(id=rec.id, headset_token=headset, expert_token=expert, created_at=rec.created_at)
 
 
@@ -106,14 +118,14 @@ async def issue_token(
     client: Annotated[str | None, Depends(client_name)],
     ctx: Annotated[AppContext, Depends(get_context)],
 ) -> TokenIssued:
-    token = new_token()
+    token, digest = _fresh_token()
     try:
-        rec = ctx.storage.issue_token(session_id, token_digest(token), body.role, body.name,
-                                      replace(issuer, client=client))  # fmt: skip
+        rec = ctx.storage.issue_token(session_id, digest, body.role, body.name, replace(issuer, client=client))
     except KeyError:  # deleted between the check and here
         raise HTTPException(404, f"no such session {session_id}") from None
-    return TokenIssued(id=rec.id, session_id=session_id, name=rec.name, role=body.role, token=token,
-                       created_at=rec.created_at)  # fmt: skip
+    return TokenIssued(
+        id=rec.id, session_id=session_id, name=rec.name, role=body.role, token=token, created_at=rec.created_at
+    )
 
 
 def _headset_info(ctx: AppContext, session_id: str) -> tuple[HeadsetInfo, dict[str, VideoTrackInfo]]:
@@ -121,8 +133,9 @@ def _headset_info(ctx: AppContext, session_id: str) -> tuple[HeadsetInfo, dict[s
     experts = len(ctx.hub.experts(session_id))
     if link is None:
         lost_at = ctx.hub.lost_at(session_id)
-        return HeadsetInfo(connected=False, connection_state=None if lost_at is None else "lost", lost_at=lost_at,
-                           experts=experts), {}  # fmt: skip
+        return HeadsetInfo(
+            connected=False, connection_state=None if lost_at is None else "lost", lost_at=lost_at, experts=experts
+        ), {}
     ch = link.channel
     cam = None if ch.camera_pose is None else PoseInfo(t=ch.camera_pose.t, T=ch.camera_pose.T_world_camera.tolist())
     probe = None if ch.probe_pose is None else PoseInfo(t=ch.probe_pose.t, T=ch.probe_pose.T_world_probe.tolist())
@@ -161,7 +174,9 @@ async def get_session(
         role=who.role,
         captures=[CaptureInfo.of(c) for c in ctx.storage.list_captures(session_id)],
         jobs=[JobInfo.of(j) for j in jobs],
-        registrations=[RegistrationInfo.of(r, ctx.approvals.quality(r)) for r in ctx.storage.list_registrations(session_id)],
+        registrations=[
+            RegistrationInfo.of(r, ctx.approvals.quality(r)) for r in ctx.storage.list_registrations(session_id)
+        ],
         headset=headset,
         video=video,
     )
@@ -190,10 +205,7 @@ async def delete_session(
     return Response(status_code=204)
 
 
-_OPERATOR_ERRORS = {
-    401: {"model": ErrorResponse, "description": "no bearer token"},
-    403: {"model": ErrorResponse, "description": "not the operator token, or a server without one"},
-}
+_OPERATOR_ERRORS = _operator_errors("no bearer token", "not the operator token, or a server without one")
 
 
 @router.get(
@@ -218,7 +230,10 @@ async def deleted_sessions(
         "(columns " + ", ".join(retention.CSV_COLUMNS) + "; `details` as JSON)."
     ),
     responses={
-        200: {"content": {"application/json": {}, "text/csv": {"schema": {"type": "string"}}}, "description": "the record"},
+        200: {
+            "content": {"application/json": {}, "text/csv": {"schema": {"type": "string"}}},
+            "description": "the record",
+        },
         **_OPERATOR_ERRORS,
         404: {"model": ErrorResponse, "description": "no deleted session with this id"},
     },
@@ -232,9 +247,16 @@ async def deleted_session_record(
     record = retention.session_record(ctx.storage, session_id)
     if record is None:
         live = ctx.storage.get_session(session_id) is not None
-        raise HTTPException(404, f"session {session_id} is not deleted (its audit is at /api/sessions/{{id}}/audit)"
-                                 if live else f"no deleted session {session_id}")  # fmt: skip
+        raise HTTPException(
+            404,
+            f"session {session_id} is not deleted (its audit is at /api/sessions/{{id}}/audit)"
+            if live
+            else f"no deleted session {session_id}",
+        )
     if format == "csv":
-        return Response(retention.record_csv(record), media_type="text/csv; charset=utf-8",
-                        headers={"Content-Disposition": f'attachment; filename="pipg-session-{session_id}.csv"'})  # fmt: skip
+        return Response(
+            retention.record_csv(record),
+            media_type="text/csv; charset=utf-8",
+            headers={"Content-Disposition": f'attachment; filename="pipg-session-{session_id}.csv"'},
+        )
     return record

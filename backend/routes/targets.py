@@ -8,7 +8,7 @@ from fastapi.responses import FileResponse
 from backend.approvals import ApprovalError, TargetState
 from backend.auth import Principal, client_name, require_role
 from backend.context import AppContext, get_context
-from backend.routes import AUTH_ERRORS, DISK_FULL, ApiRoute
+from backend.routes import AUTH_ERRORS, DISK_FULL, ApiRoute, Responses
 from backend.schemas import (
     ApprovalInfo,
     ApproveRequest,
@@ -26,7 +26,7 @@ from pipeline.spec import RESULT_FILES
 
 router = APIRouter(tags=["targets"], route_class=ApiRoute)
 
-_NOT_FOUND = {404: {"model": ErrorResponse, "description": "no such registration or plane in this session"}}
+_NOT_FOUND: Responses = {404: {"model": ErrorResponse, "description": "no such registration or plane in this session"}}
 
 #: Files whose content the headset token may not read: targets.json holds the proposed,
 #: unapproved poses, and the headset only ever receives approved ones.
@@ -85,9 +85,13 @@ async def list_targets(
     if reg is None:
         return TargetList(registration_id=None, targets=[])
     states = ctx.approvals.targets(reg)
-    return TargetList(registration_id=reg.id, capture_id=reg.capture_id, created_at=reg.created_at,
-                      quality=QualityInfo(**ctx.approvals.quality(reg)),
-                      targets=[_info(s, who.role) for s in states])  # fmt: skip
+    return TargetList(
+        registration_id=reg.id,
+        capture_id=reg.capture_id,
+        created_at=reg.created_at,
+        quality=QualityInfo(**ctx.approvals.quality(reg)),
+        targets=[_info(s, who.role) for s in states],
+    )
 
 
 def _state(ctx: AppContext, session_id: str, registration_id: str, plane: str) -> TargetState:
@@ -126,8 +130,15 @@ async def approve_target(
 ) -> ApproveResult:
     body = body or ApproveRequest()
     try:
-        d = ctx.approvals.approve(session_id, plane, who.actor(client), body.T_world_probe, body.registration_id,
-                                  override=body.override, override_reason=body.override_reason)  # fmt: skip
+        d = ctx.approvals.approve(
+            session_id,
+            plane,
+            who.actor(client),
+            body.T_world_probe,
+            body.registration_id,
+            override=body.override,
+            override_reason=body.override_reason,
+        )
     except ApprovalError as e:
         raise _http(e) from None
     out = d.outcome
@@ -207,19 +218,29 @@ async def audit_log(
     },
 )
 async def registration_file(
-    session_id: str, registration_id: str, name: str,
-    who: Principal = Depends(require_role("any")), ctx: AppContext = Depends(get_context),
-) -> FileResponse:  # fmt: skip
+    session_id: str,
+    registration_id: str,
+    name: str,
+    who: Principal = Depends(require_role("any")),
+    ctx: AppContext = Depends(get_context),
+) -> FileResponse:
     reg = ctx.storage.get_registration(registration_id)
     if reg is None or reg.session_id != session_id:
         raise HTTPException(404, f"no registration {registration_id} in this session")
     if name not in RESULT_FILES:
         raise HTTPException(404, f"no file {name!r}; a registration result has {', '.join(RESULT_FILES)}")
     if name in _EXPERT_ONLY_FILES and who.role != "expert":
-        raise HTTPException(403, f"{name} holds unapproved targets and needs the expert token; "
-                                 "the headset receives approved targets on the data channel")
+        raise HTTPException(
+            403,
+            f"{name} holds unapproved targets and needs the expert token; "
+            "the headset receives approved targets on the data channel",
+        )
     path = ctx.storage.abspath(reg.path) / name
     if not path.is_file():
         raise HTTPException(404, f"registration {registration_id} has no {name}")
-    return FileResponse(path, media_type=_MEDIA_TYPES.get(path.suffix, "application/octet-stream"), filename=name,
-                        content_disposition_type="inline")
+    return FileResponse(
+        path,
+        media_type=_MEDIA_TYPES.get(path.suffix, "application/octet-stream"),
+        filename=name,
+        content_disposition_type="inline",
+    )

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+from aiortc import RTCSessionDescription
 from fastapi import APIRouter, Depends, HTTPException
 
 from backend.auth import Principal, require_role
@@ -12,6 +15,11 @@ from backend.webrtc.expert import VideoUnavailable
 from backend.webrtc.peer import OfferError
 
 router = APIRouter(tags=["webrtc"], route_class=ApiRoute)
+
+
+def _answer(desc: RTCSessionDescription, tracks: Sequence[str | None]) -> SdpAnswer:
+    """The API's answer; validated, so that a description that is not an answer fails here and is never sent."""
+    return SdpAnswer.model_validate({"sdp": desc.sdp, "type": desc.type, "tracks": list(tracks)})
 
 
 @router.post(
@@ -27,15 +35,16 @@ router = APIRouter(tags=["webrtc"], route_class=ApiRoute)
     responses={**AUTH_ERRORS, 400: {"model": ErrorResponse, "description": "unusable offer (why in detail)"}},
 )
 async def headset_offer(
-    session_id: str, offer: SdpOffer, who: Principal = Depends(require_role("headset")),
+    session_id: str,
+    offer: SdpOffer,
+    who: Principal = Depends(require_role("headset")),
     ctx: AppContext = Depends(get_context),
-) -> SdpAnswer:  # fmt: skip
+) -> SdpAnswer:
     try:
         link = await ctx.connect_headset(session_id, offer.sdp, offer.type)
     except OfferError as e:
         raise HTTPException(400, str(e)) from None
-    desc = link.pc.localDescription
-    return SdpAnswer(sdp=desc.sdp, type=desc.type, tracks=link.roles())
+    return _answer(link.pc.localDescription, link.roles())
 
 
 @router.post(
@@ -45,19 +54,21 @@ async def headset_offer(
     description=(
         "The offer has receive-only video transceivers; the answer sends the headset's first-person camera "
         "on the first and the ultrasound on the second (`tracks` says which). 409 while no headset streams: "
-        "none is connected (one still connecting counts as not yet; wait for `headset.connected`), or it sends no video."
+        "none is connected (one still connecting counts as not yet; wait for `headset.connected`), "
+        "or it sends no video."
     ),
     responses={**AUTH_ERRORS, 400: {"model": ErrorResponse}, 409: {"model": ErrorResponse}},
 )
 async def expert_offer(
-    session_id: str, offer: SdpOffer, who: Principal = Depends(require_role("expert")),
+    session_id: str,
+    offer: SdpOffer,
+    who: Principal = Depends(require_role("expert")),
     ctx: AppContext = Depends(get_context),
-) -> SdpAnswer:  # fmt: skip
+) -> SdpAnswer:
     try:
         viewer = await ctx.hub.connect_expert(session_id, offer.sdp, offer.type)
     except OfferError as e:
         raise HTTPException(400, str(e)) from None
     except VideoUnavailable as e:
         raise HTTPException(409, str(e)) from None
-    desc = viewer.pc.localDescription
-    return SdpAnswer(sdp=desc.sdp, type=desc.type, tracks=viewer.tracks)
+    return _answer(viewer.pc.localDescription, viewer.tracks)

@@ -21,6 +21,7 @@ import logging
 import time
 from collections.abc import Callable
 
+from aiortc import RTCDataChannel
 from aiortc.exceptions import InvalidStateError
 
 from backend.webrtc.messages import (
@@ -66,14 +67,20 @@ class MessageChannel:
         ack_timeout_s: Default timeout of :meth:`request`.
     """
 
-    def __init__(self, sends: frozenset[str], receives: frozenset[str], *,
-                 on_message: MessageHandler | None = None, ack_timeout_s: float = 5.0):  # fmt: skip
+    def __init__(
+        self,
+        sends: frozenset[str],
+        receives: frozenset[str],
+        *,
+        on_message: MessageHandler | None = None,
+        ack_timeout_s: float = 5.0,
+    ):
         self.sends = sends
         self.receives = receives
         self.ack_timeout_s = ack_timeout_s
         self._handlers: list[MessageHandler] = [on_message] if on_message else []
-        self._open_callbacks: list[Callable[[], None]] = []
-        self._dc = None
+        self._open_callbacks: list[Callable[[], object]] = []
+        self._dc: RTCDataChannel | None = None
         self._next_seq = 1
         self._pending: dict[int, asyncio.Future[float]] = {}
         self._opened = asyncio.Event()
@@ -87,14 +94,14 @@ class MessageChannel:
         """Also call ``handler(seq, message)`` for every valid incoming message (before its ack)."""
         self._handlers.append(handler)
 
-    def on_open(self, callback: Callable[[], None]) -> None:
+    def on_open(self, callback: Callable[[], object]) -> None:
         """Call ``callback()`` once the channel is open (at once if it already is)."""
         if self._opened.is_set():
             self._run_open_callback(callback)
         else:
             self._open_callbacks.append(callback)
 
-    def attach(self, dc) -> None:
+    def attach(self, dc: RTCDataChannel) -> None:
         """Bind to an ``RTCDataChannel`` (the one labelled ``pipg``)."""
         self._dc = dc
         dc.on("message", self._on_text)
@@ -111,7 +118,7 @@ class MessageChannel:
             self._run_open_callback(cb)
 
     @staticmethod
-    def _run_open_callback(cb: Callable[[], None]) -> None:
+    def _run_open_callback(cb: Callable[[], object]) -> None:
         try:
             cb()
         except Exception:
@@ -137,7 +144,7 @@ class MessageChannel:
         """
         if message.TYPE not in self.sends:
             raise ValueError(f"this side does not send {message.TYPE!r} messages")
-        if not self.is_open:
+        if self._dc is None or not self.is_open:
             raise ChannelClosed("the pipg data channel is not open")
         if isinstance(message, Ack):
             seq = message.seq
@@ -163,7 +170,7 @@ class MessageChannel:
         fut: asyncio.Future[float] = asyncio.get_running_loop().create_future()
         seq = self.send(message)
         self._pending[seq] = fut
-        fut.add_done_callback(lambda _f, seq=seq: self._pending.pop(seq, None))
+        fut.add_done_callback(lambda _f: self._pending.pop(seq, None))
         return seq, fut
 
     async def request(self, message: Message, timeout: float | None = None) -> float:
@@ -176,7 +183,7 @@ class MessageChannel:
         seq, fut = self.send_tracked(message)
         try:
             return await asyncio.wait_for(fut, self.ack_timeout_s if timeout is None else timeout)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise AckTimeout(f"no ack for {message.TYPE} #{seq}") from None
 
     async def drain(self, timeout: float = 2.0) -> bool:

@@ -68,9 +68,18 @@ class HeadsetClient:
         inbox: ``(seq, message)`` of every backend message received, in order.
     """
 
-    def __init__(self, base_url: str, session_id: str, token: str, tracks: Sequence[MediaStreamTrack] = (),
-                 *, roles: Sequence[str] | None = None, loopback: bool = False, ice_servers: tuple[str, ...] = (),
-                 client_name: str = "pipg-aiortc"):  # fmt: skip
+    def __init__(
+        self,
+        base_url: str,
+        session_id: str,
+        token: str,
+        tracks: Sequence[MediaStreamTrack] = (),
+        *,
+        roles: Sequence[str] | None = None,
+        loopback: bool = False,
+        ice_servers: tuple[str, ...] = (),
+        client_name: str = "pipg-aiortc",
+    ):
         self.url = f"{base_url.rstrip('/')}/api/sessions/{session_id}/webrtc/headset"
         self.client_name = client_name
         self.token = token
@@ -94,6 +103,7 @@ class HeadsetClient:
 
     async def next_message(self, type_: str | None = None, timeout: float = 10.0) -> tuple[int, Message]:
         """The next received message (of ``type_``, skipping others)."""
+
         async def get():
             while True:
                 seq, msg = await self.inbox.get()
@@ -114,8 +124,16 @@ class ExpertClient:
         consumers: One :class:`TrackConsumer` per received track, keyed by role.
     """
 
-    def __init__(self, base_url: str, session_id: str, token: str, *, n_tracks: int = 2,
-                 loopback: bool = False, ice_servers: tuple[str, ...] = ()):  # fmt: skip
+    def __init__(
+        self,
+        base_url: str,
+        session_id: str,
+        token: str,
+        *,
+        n_tracks: int = 2,
+        loopback: bool = False,
+        ice_servers: tuple[str, ...] = (),
+    ):
         self.url = f"{base_url.rstrip('/')}/api/sessions/{session_id}/webrtc/expert"
         self.token = token
         self.n_tracks = n_tracks

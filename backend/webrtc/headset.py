@@ -50,19 +50,28 @@ def check_headset_offer(parsed: SessionDescription) -> None:
     """
     kinds = [m.kind for m in parsed.media]
     if "audio" in kinds:
-        raise OfferError("the headset offer must not contain audio; send only the two video tracks and the data channel")
+        raise OfferError(
+            "the headset offer must not contain audio; send only the two video tracks and the data channel"
+        )
     if kinds.count("video") > len(TRACK_ROLES):
-        raise OfferError(f"the headset offer has {kinds.count('video')} video tracks; expected at most {len(TRACK_ROLES)} (fpv, ultrasound)")
+        raise OfferError(
+            f"the headset offer has {kinds.count('video')} video tracks; "
+            f"expected at most {len(TRACK_ROLES)} (fpv, ultrasound)"
+        )
     for i, m in enumerate(m for m in parsed.media if m.kind == "video"):
         rejected = m.port == 0 and not m.bundle_only  # refused by the client itself
         # aiortc would answer an m-line without a common codec rejected: a silent "tracks": [].
         if not rejected and not find_common_codecs(CODECS["video"], m.rtp.codecs):
             names = {c.mimeType.split("/")[-1] for c in m.rtp.codecs} - {"rtx", "red", "ulpfec"}
             offered = ", ".join(sorted(names)) or "none"
-            raise OfferError(f"no supported video codec in the offer; offer VP8 or H.264 (packetization-mode 1) "
-                             f"(video track {i} offers: {offered})")  # fmt: skip
+            raise OfferError(
+                f"no supported video codec in the offer; offer VP8 or H.264 (packetization-mode 1) "
+                f"(video track {i} offers: {offered})"
+            )
     if "application" not in kinds:
-        raise OfferError(f"the headset offer has no data channel: create the {CHANNEL_LABEL!r} data channel before the offer")
+        raise OfferError(
+            f"the headset offer has no data channel: create the {CHANNEL_LABEL!r} data channel before the offer"
+        )
 
 
 class HeadsetLink(Peer):
@@ -114,7 +123,10 @@ class HeadsetLink(Peer):
         n = len(self._sources)
         hello = self.channel.hello
         if hello is not None and hello.tracks:
-            return list(hello.tracks[:n]) + [r for r in TRACK_ROLES if r not in hello.tracks][: max(0, n - len(hello.tracks))]
+            return (
+                list(hello.tracks[:n])
+                + [r for r in TRACK_ROLES if r not in hello.tracks][: max(0, n - len(hello.tracks))]
+            )
         ids = [s.id for s in self._sources]
         if len(set(ids)) == n and all(i in TRACK_ROLES for i in ids):
             return ids
@@ -143,8 +155,11 @@ class HeadsetLink(Peer):
 
     def _lost(self, silence_s: float) -> None:
         self.lost_at = time.time()
-        log.warning("the headset of session %s is lost: nothing received on the data channel for %.1f s",
-                    self.session_id, silence_s)  # fmt: skip
+        log.warning(
+            "the headset of session %s is lost: nothing received on the data channel for %.1f s",
+            self.session_id,
+            silence_s,
+        )
         self.close_soon(f"heartbeat lost: nothing received for {silence_s:.1f} s")
 
     async def release(self) -> None:

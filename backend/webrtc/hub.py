@@ -49,8 +49,9 @@ class PeerHub:
     def peers(self) -> list[Peer]:
         return [*self._headsets.values(), *(v for vs in self._experts.values() for v in vs)]
 
-    async def connect_headset(self, session_id: str, sdp: str, type_: str,
-                              on_message: MessageHandler | None = None) -> HeadsetLink:  # fmt: skip
+    async def connect_headset(
+        self, session_id: str, sdp: str, type_: str, on_message: MessageHandler | None = None
+    ) -> HeadsetLink:
         """Answer a headset's offer, replacing the session's previous link.
 
         Raises:
@@ -90,8 +91,10 @@ class PeerHub:
             raise VideoUnavailable("no headset is connected to this session; connect the expert after the headset")
         if link.state != "connected":
             # A viewer answered now would relay nothing until then, and end if the headset never connects.
-            raise VideoUnavailable(f"the headset of this session is not connected yet (connection state {link.state!r}); "
-                                   "connect the expert once the session's headset.connected is true")  # fmt: skip
+            raise VideoUnavailable(
+                f"the headset of this session is not connected yet (connection state {link.state!r}); "
+                "connect the expert once the session's headset.connected is true"
+            )
         viewer = ExpertViewer(session_id, self.options, link)
         viewer.on_closed(self._expert_closed)
         try:

@@ -108,7 +108,7 @@ class Message:
         return out
 
     @classmethod
-    def from_wire(cls, d: dict[str, Any]) -> "Message":
+    def from_wire(cls, d: dict[str, Any]) -> Message:
         raise NotImplementedError
 
 
@@ -215,7 +215,12 @@ class JobProgress(Message):
 
     @classmethod
     def from_wire(cls, d):
-        return cls(_str("job_id", d.get("job_id")), str(d.get("stage")), _num("fraction", d.get("fraction")), str(d.get("state", "running")))
+        return cls(
+            _str("job_id", d.get("job_id")),
+            str(d.get("stage")),
+            _num("fraction", d.get("fraction")),
+            str(d.get("state", "running")),
+        )
 
 
 @dataclass(frozen=True)
@@ -258,8 +263,13 @@ class TargetApproved(Message):
         override = d.get("override", False)
         if not isinstance(override, bool):
             raise ProtocolError("target_approved.override must be true or false")
-        return cls(_str("plane", d.get("plane")), _rigid("T_world_probe", d.get("T_world_probe")),
-                   _str("approval_id", d.get("approval_id")), None if rid is None else str(rid), override)  # fmt: skip
+        return cls(
+            _str("plane", d.get("plane")),
+            _rigid("T_world_probe", d.get("T_world_probe")),
+            _str("approval_id", d.get("approval_id")),
+            None if rid is None else str(rid),
+            override,
+        )
 
 
 @dataclass(frozen=True)
@@ -289,15 +299,28 @@ class Error(Message):
         return cls(str(d.get("message")), ref if isinstance(ref, int) else None)
 
 
-_ALL_TYPES: tuple[type[Message], ...] = (Hello, CameraPose, ProbePose, CaptureReady, Ack, Ping, JobProgress,
-                                         RegistrationReady, TargetApproved, TargetWithdrawn, Error)  # fmt: skip
+_ALL_TYPES: tuple[type[Message], ...] = (
+    Hello,
+    CameraPose,
+    ProbePose,
+    CaptureReady,
+    Ack,
+    Ping,
+    JobProgress,
+    RegistrationReady,
+    TargetApproved,
+    TargetWithdrawn,
+    Error,
+)
 MESSAGE_TYPES: dict[str, type[Message]] = {m.TYPE: m for m in _ALL_TYPES}
 HEADSET_TO_BACKEND = frozenset({"hello", "camera_pose", "probe_pose", "capture_ready", "ack", "ping"})
-BACKEND_TO_HEADSET = frozenset({"job_progress", "registration_ready", "target_approved", "target_withdrawn", "ack",
-                                "ping", "error"})  # fmt: skip
+BACKEND_TO_HEADSET = frozenset(
+    {"job_progress", "registration_ready", "target_approved", "target_withdrawn", "ack", "ping", "error"}
+)
 #: Types the receiver must acknowledge with ``ack {seq}``.
-NEEDS_ACK = frozenset({"hello", "capture_ready", "ping", "job_progress", "registration_ready", "target_approved",
-                       "target_withdrawn"})  # fmt: skip
+NEEDS_ACK = frozenset(
+    {"hello", "capture_ready", "ping", "job_progress", "registration_ready", "target_approved", "target_withdrawn"}
+)
 
 
 def encode(seq: int, message: Message) -> str:

@@ -76,11 +76,15 @@ def parse_offer(sdp: str, type_: str) -> tuple[RTCSessionDescription, SessionDes
             continue  # a rejected m-line needs no transport attributes
         # aiortc drops a section's DTLS parameters when it has no a=setup (and then fails obscurely).
         if m.dtls is None:
-            raise OfferError(f"media section {i} ({m.kind}) has no 'a=setup' attribute; an offer must say "
-                             "'a=setup:actpass' (or active/passive) for DTLS")  # fmt: skip
+            raise OfferError(
+                f"media section {i} ({m.kind}) has no 'a=setup' attribute; an offer must say "
+                "'a=setup:actpass' (or active/passive) for DTLS"
+            )
         if not m.dtls.fingerprints:
-            raise OfferError(f"media section {i} ({m.kind}) has no DTLS fingerprint ('a=fingerprint:sha-256 ...'); "
-                             "the media must be encrypted with DTLS-SRTP")  # fmt: skip
+            raise OfferError(
+                f"media section {i} ({m.kind}) has no DTLS fingerprint ('a=fingerprint:sha-256 ...'); "
+                "the media must be encrypted with DTLS-SRTP"
+            )
     if not any(m.ice_candidates for m in parsed.media):
         raise OfferError(
             "the SDP offer carries no ICE candidates: wait until ICE gathering is complete before sending it "
@@ -104,7 +108,7 @@ class Peer:
         self.options = options
         self.name = name
         self.pc = RTCPeerConnection(rtc_configuration(options.ice_servers))
-        self._on_closed: list[Callable[["Peer"], None]] = []
+        self._on_closed: list[Callable[[Peer], None]] = []
         self._close_task: asyncio.Task | None = None
         self._watchdog: asyncio.Task | None = None
         self.close_reason: str | None = None
@@ -119,7 +123,7 @@ class Peer:
     def closed(self) -> bool:
         return self._close_task is not None
 
-    def on_closed(self, callback: Callable[["Peer"], None]) -> None:
+    def on_closed(self, callback: Callable[[Peer], None]) -> None:
         self._on_closed.append(callback)
 
     def _state_changed(self) -> None:
@@ -140,7 +144,9 @@ class Peer:
         answer = await self.pc.createAnswer()
         with loopback_candidates(self.options.loopback):
             await self.pc.setLocalDescription(answer)
-        self._watchdog = asyncio.get_running_loop().create_task(self._connect_watchdog(), name=f"pipg-{self.name}-watchdog")
+        self._watchdog = asyncio.get_running_loop().create_task(
+            self._connect_watchdog(), name=f"pipg-{self.name}-watchdog"
+        )
         return self.pc.localDescription
 
     async def _connect_watchdog(self) -> None:

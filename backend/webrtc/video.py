@@ -12,7 +12,9 @@ import asyncio
 import collections
 import time
 from dataclasses import dataclass
+from typing import cast
 
+import av
 import numpy as np
 from aiortc.mediastreams import MediaStreamError, MediaStreamTrack
 
@@ -52,7 +54,7 @@ class TrackConsumer:
         self.track = track
         self.role = role
         self.frames = 0
-        self.latest = None  # av.VideoFrame
+        self.latest: av.VideoFrame | None = None
         self._arrivals: collections.deque[float] = collections.deque()
         self._last_arrival: float | None = None
         self._task: asyncio.Task | None = None
@@ -69,7 +71,8 @@ class TrackConsumer:
     async def _run(self) -> None:
         while True:
             try:
-                frame = await self.track.recv()
+                # A received video track yields decoded frames (packets only come from an encoded source).
+                frame = cast(av.VideoFrame, await self.track.recv())
             except MediaStreamError:
                 return
             now = time.monotonic()
@@ -109,7 +112,7 @@ class TrackConsumer:
         f = self.latest
         return None if f is None else f.to_ndarray(format="rgb24")
 
-    async def next_frame(self, timeout: float | None = None):
+    async def next_frame(self, timeout: float | None = None) -> av.VideoFrame | None:
         """Wait for the next frame to arrive and return it."""
         self._new_frame.clear()
         await asyncio.wait_for(self._new_frame.wait(), timeout)

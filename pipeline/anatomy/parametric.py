@@ -62,6 +62,10 @@ _MAX_SKIN_SLOPE = 1.0  # |dZ/dS| of the midline skin used to place the sternum u
 _MAX_TISSUE = 0.12  # m: a non-trunk hit farther than this beyond a cage point is not its skin
 
 
+#: A quadratic Bézier curve's control points (p0, p1, p2), each (2,).
+_Bezier = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
 def _bezier(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray, u: np.ndarray) -> np.ndarray:
     """(N,2) points of a quadratic Bézier curve at parameters (N,)."""
     u = np.asarray(u, dtype=np.float64)[:, None]
@@ -82,10 +86,15 @@ class _LevelMap:
         self.pa = self.nominal(np.asarray(anchor_levels))
         self.sa = np.asarray(anchor_s, dtype=np.float64)
         self.beta = np.array(
-            [(self.sa[1] - self.sa[0]) / (self.pa[1] - self.pa[0]), (self.sa[2] - self.sa[1]) / (self.pa[2] - self.pa[1])]
+            [
+                (self.sa[1] - self.sa[0]) / (self.pa[1] - self.pa[0]),
+                (self.sa[2] - self.sa[1]) / (self.pa[2] - self.pa[1]),
+            ]
         )
         if not (self.beta < 0).all():
-            raise AnatomyError("the fitted sternum does not run caudally from the jugular notch; is the body's trunk complete?")
+            raise AnatomyError(
+                "the fitted sternum does not run caudally from the jugular notch; is the body's trunk complete?"
+            )
 
     def nominal(self, level: np.ndarray) -> np.ndarray:
         level = np.asarray(level, dtype=np.float64)
@@ -110,7 +119,9 @@ class _LevelMap:
     def level(self, s: np.ndarray | float) -> np.ndarray:
         """Vertebral level of cranial coordinates S (same shape)."""
         s = np.asarray(s, dtype=np.float64)
-        p = np.where(s > self.sa[1], self.pa[0] + (s - self.sa[0]) / self.beta[0], self.pa[1] + (s - self.sa[1]) / self.beta[1])
+        p = np.where(
+            s > self.sa[1], self.pa[0] + (s - self.sa[0]) / self.beta[0], self.pa[1] + (s - self.sa[1]) / self.beta[1]
+        )
         return self._nominal_inv(p)
 
 
@@ -191,7 +202,9 @@ class _Fit:
     def to_axis(self, w: np.ndarray) -> np.ndarray:
         return (np.asarray(w) - self.o) @ self.R
 
-    def cast_axis(self, origins: np.ndarray, directions: np.ndarray, max_body: np.ndarray | float | None = None) -> np.ndarray:
+    def cast_axis(
+        self, origins: np.ndarray, directions: np.ndarray, max_body: np.ndarray | float | None = None
+    ) -> np.ndarray:
         """Distances (N,) from axis-coordinate origins along axis-coordinate directions to the skin (NaN on a miss).
 
         Trunk faces only, unless ``max_body`` is given: then rays that find no trunk face may end on
@@ -325,7 +338,15 @@ class _Fit:
             bone = self.to_w(np.stack([np.zeros(len(ls)), sz[:, 0], sz[:, 1]], axis=1))
             self.refine_frame(bone, (float(sz[-1, 0]), float(sz[0, 0])))
 
-        names = ["jugular_notch", "manubrium", "sternal_angle", "sternal_body", "xiphisternal_joint", "xiphoid", "subxiphoid"]
+        names = [
+            "jugular_notch",
+            "manubrium",
+            "sternal_angle",
+            "sternal_body",
+            "xiphisternal_joint",
+            "xiphoid",
+            "subxiphoid",
+        ]
         arcs = np.array(
             [
                 0.0,
@@ -385,7 +406,7 @@ class _Builder:
     def a(self, side: str, s: np.ndarray) -> np.ndarray:
         return self.a_max[side] * P.cage_width_fraction(self.lv.level(s))
 
-    def b_ant(self, s: np.ndarray) -> np.ndarray:
+    def b_ant(self, s: float | np.ndarray) -> np.ndarray:
         s = np.asarray(s, dtype=np.float64)
         s_jn, s_xs = self.st["jugular_notch"][1], self.st["xiphisternal_joint"][1]
         bone = np.interp(s, self.prof.s, self.prof.ant) - self.f.t_sternum - self.zc
@@ -395,7 +416,7 @@ class _Builder:
         out = np.where(s > s_jn, b_jn, out)
         return np.maximum(out, 0.03)
 
-    def b_post(self, s: np.ndarray) -> np.ndarray:
+    def b_post(self, s: float | np.ndarray) -> np.ndarray:
         return np.maximum(self.zc + np.interp(s, self.prof.s, self.prof.post) - self.f.t_back, 0.03)
 
     # The cross-section at level S: |x/a|^p + |(z - zc)/b|^p = 1, with the anterior half (θ <= 90°) a
@@ -403,10 +424,10 @@ class _Builder:
     # the posterior half an ellipse. θ is the superellipse's parameter: 0 anterior midline, π posterior.
 
     @staticmethod
-    def _exponent(theta: np.ndarray) -> np.ndarray:
+    def _exponent(theta: float | np.ndarray) -> np.ndarray:
         return np.where(np.asarray(theta) <= np.pi / 2, P.CAGE_ANTERIOR_EXPONENT, 2.0)
 
-    def cage(self, side: str, theta: np.ndarray, s: np.ndarray) -> np.ndarray:
+    def cage(self, side: str, theta: float | np.ndarray, s: float | np.ndarray) -> np.ndarray:
         """(N,3) axis coordinates of the cage surface at parameters θ and levels S."""
         theta, s = np.broadcast_arrays(np.asarray(theta, float), np.asarray(s, float))
         sign = 1.0 if side == "left" else -1.0
@@ -431,11 +452,11 @@ class _Builder:
         u = np.clip(np.abs(x) / self.a(side, s), 0.0, 1.0) ** (P.CAGE_ANTERIOR_EXPONENT / 2.0)
         return np.arcsin(np.clip(u, 0.0, 0.999))
 
-    def z_vertebra(self, s: np.ndarray) -> np.ndarray:
+    def z_vertebra(self, s: float | np.ndarray) -> np.ndarray:
         post, ant = np.interp(s, self.prof.s, self.prof.post), np.interp(s, self.prof.s, self.prof.ant)
         return -post + P.VERTEBRA_DEPTH_FRACTION * (ant + post)
 
-    def sternal_half_width(self, s: np.ndarray) -> np.ndarray:
+    def sternal_half_width(self, s: float | np.ndarray) -> np.ndarray:
         st = self.st
         ks = [st["xiphoid"][1], st["xiphisternal_joint"][1], st["sternal_angle"][1], st["jugular_notch"][1]]
         return np.interp(s, ks, [self.w_xiph, self.w_body, self.w_body, self.w_man])
@@ -466,7 +487,9 @@ class _Builder:
         sign = 1.0 if side == "left" else -1.0
         lv, k_s = self.lv, self.scale
         notch_s = self._costal_notch_s()
-        bones, curves, beziers = {}, {}, {}
+        bones: dict[int, np.ndarray] = {}
+        curves: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # (θ, S) samples
+        beziers: dict[int, _Bezier] = {}
         tau = np.linspace(0.0, 1.0, 28)
         for k in range(1, 13):
             l_head = P.RIB_HEAD_LEVEL[k - 1]
@@ -504,12 +527,18 @@ class _Builder:
             beziers[k] = (p0, p1, p2)
         return bones, curves, beziers
 
-    def cartilage_points(self, side: str, bez, u: np.ndarray) -> np.ndarray:
+    def cartilage_points(self, side: str, bez: _Bezier, u: np.ndarray) -> np.ndarray:
         xs = _bezier(*bez, u)
         th = self.theta_of_x(side, xs[:, 0], xs[:, 1])
         return self.cage(side, th, xs[:, 1])
 
-    def anterior_curve(self, side: str, k: int, curves, beziers) -> tuple[np.ndarray, np.ndarray]:
+    def anterior_curve(
+        self,
+        side: str,
+        k: int,
+        curves: dict[int, tuple[np.ndarray, np.ndarray]],
+        beziers: dict[int, _Bezier],
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(θ, S) samples of rib k from its angle to its anterior end (cartilage included)."""
         th, s = curves[k]
         if k in beziers:

@@ -228,7 +228,9 @@ class ThoracicSkeleton:
         if d.get("format") != SKELETON_FORMAT:
             raise AnatomyError(f"not a skeleton.json (format {d.get('format')!r}, expected {SKELETON_FORMAT!r})")
         if d.get("version") != SKELETON_VERSION:
-            raise AnatomyError(f"unsupported skeleton.json version {d.get('version')!r} (this PIPG reads {SKELETON_VERSION})")
+            raise AnatomyError(
+                f"unsupported skeleton.json version {d.get('version')!r} (this PIPG reads {SKELETON_VERSION})"
+            )
         try:
             return ThoracicSkeleton(
                 landmarks=dict(d["landmarks"]),
@@ -256,4 +258,3 @@ class SkeletonBackend(Protocol):
     def fit(self, body: PosedBody) -> ThoracicSkeleton:
         """The skeleton of ``body`` (vertices, joints and part labels in W)."""
         ...
-

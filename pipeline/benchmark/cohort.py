@@ -27,13 +27,17 @@ from pipeline.benchmark.config import METRICS, BenchConfig
 from pipeline.benchmark.metrics import PlaneScore, score_plane, torso_errors
 from pipeline.guidance import PLANES, ProbeTarget
 from pipeline.progress import ProgressCallback, no_progress
-from pipeline.registration.evaluation import torso_surface_distance
 from pipeline.registration import MODES, RegistrationConfig, RegistrationResult, register
+from pipeline.registration.evaluation import torso_surface_distance
 from pipeline.synthetic.generate import SyntheticCase, synthesize
 from pipeline.synthetic.subjects import Subject, sample_subject
 
 #: BMI bands (kg/m²) the stratified cohort cycles through: (name, lower bound, upper bound).
-BMI_BANDS: tuple[tuple[str, float, float], ...] = (("lean", 0.0, 22.0), ("average", 22.0, 27.0), ("heavy", 27.0, np.inf))
+BMI_BANDS: tuple[tuple[str, float, float], ...] = (
+    ("lean", 0.0, 22.0),
+    ("average", 22.0, 27.0),
+    ("heavy", 27.0, np.inf),
+)
 #: Candidate draws per subject before the stratified cohort settles for a sex match only.
 MAX_DRAWS = 40
 
@@ -145,9 +149,7 @@ class CaseSpec:
 
 def cohort_cases(config: BenchConfig, subjects: tuple[CohortSubject, ...]) -> tuple[CaseSpec, ...]:
     """Every subject in every posture, subject by subject."""
-    return tuple(
-        CaseSpec(i, s, p) for i, (s, p) in enumerate((s, p) for s in subjects for p in config.postures)
-    )
+    return tuple(CaseSpec(i, s, p) for i, (s, p) in enumerate((s, p) for s in subjects for p in config.postures))
 
 
 def _rss_bytes() -> int | None:
@@ -370,7 +372,9 @@ def run_mode(
             result = register(case.capture, reg_config, progress=progress)
         seconds = time.perf_counter() - t
     except Exception as e:  # noqa: BLE001 - a failing case is reported, never dropped
-        return ModeRun(mode, False, _describe(e), time.perf_counter() - t, rss_start=sampler.start, rss_peak=sampler.peak)
+        return ModeRun(
+            mode, False, _describe(e), time.perf_counter() - t, rss_start=sampler.start, rss_peak=sampler.peak
+        )
     base: dict[str, Any] = {
         "seconds": seconds,
         "rss_start": sampler.start,
@@ -387,9 +391,17 @@ def run_mode(
     except Exception as e:  # noqa: BLE001
         return ModeRun(mode, False, f"scoring failed: {_describe(e)}", timings=dict(result.timings), **base)
     return ModeRun(
-        mode, True, None, timings=timings, torso_tilt=tilt, torso_spin=spin, torso_surface=surface_distance,
-        scores=scores, missing_planes=missing, **base,
-    )  # fmt: skip
+        mode,
+        True,
+        None,
+        timings=timings,
+        torso_tilt=tilt,
+        torso_spin=spin,
+        torso_surface=surface_distance,
+        scores=scores,
+        missing_planes=missing,
+        **base,
+    )
 
 
 @contextmanager
@@ -419,7 +431,9 @@ def _run_case(spec: CaseSpec, config: BenchConfig, progress: ProgressCallback) -
     stage = "simulation failed"
     try:
         progress("synth", 0.0)
-        case = synthesize(config.synth_config(spec.posture, spec.subject.synth_seed), progress=lambda s, f: progress("synth", f / n))
+        case = synthesize(
+            config.synth_config(spec.posture, spec.subject.synth_seed), progress=lambda s, f: progress("synth", f / n)
+        )
         synth_seconds = time.perf_counter() - t
         stage = "ground truth failed (skeleton and targets of the true body)"
         truth_skeleton, truth = case.ground_truth_guidance(preset="all")
@@ -431,10 +445,20 @@ def _run_case(spec: CaseSpec, config: BenchConfig, progress: ProgressCallback) -
         return CaseRun(spec, False, message, time.perf_counter() - t, None, modes)
     runs = []
     for i, mode in enumerate(config.modes):
+
+        def mode_progress(stage: str, fraction: float, i: int = i) -> None:
+            progress(config.modes[i], (1 + i + fraction) / n)
+
         runs.append(
             run_mode(
-                spec, config, case, mode, surface, truth_skeleton, truth_targets,
-                progress=lambda s, f, i=i: progress(config.modes[i], (1 + i + f) / n),
+                spec,
+                config,
+                case,
+                mode,
+                surface,
+                truth_skeleton,
+                truth_targets,
+                progress=mode_progress,
             )
         )
     progress("done", 1.0)
@@ -464,7 +488,11 @@ def run_cohort(
         cases = []
         for k, spec in enumerate(specs):
             label = f"{k + 1}/{len(specs)} {spec.id}"
-            run = run_case(spec, config, lambda s, f, k=k, label=label: report(f"{label} · {s}", (k + f) / len(specs)))
+
+            def case_progress(stage: str, fraction: float, k: int = k, label: str = label) -> None:
+                report(f"{label} · {stage}", (k + fraction) / len(specs))
+
+            run = run_case(spec, config, case_progress)
             cases.append(run)
             if on_case is not None:
                 on_case(run)

@@ -156,7 +156,9 @@ class BenchConfig:
             raise BenchError("name at least one posture")
         bad = [p for p in self.postures if p not in BENCH_POSTURES]
         if bad or len(set(self.postures)) != len(self.postures):
-            raise BenchError(f"postures must be distinct names from {', '.join(BENCH_POSTURES)}, got {list(self.postures)}")
+            raise BenchError(
+                f"postures must be distinct names from {', '.join(BENCH_POSTURES)}, got {list(self.postures)}"
+            )
         if not self.modes:
             raise BenchError("name at least one registration mode")
         if self.priors not in PRIORS:
@@ -178,7 +180,9 @@ class BenchConfig:
                 raise BenchError(f"{name} is in metres and must be within ±5, got {v!r}")
         if self.prior_bias_sd is not None and self.prior_bias_sd < 0:
             raise BenchError(f"prior_bias_sd must be non-negative, got {self.prior_bias_sd!r}")
-        if self.torch_threads is not None and (not isinstance(self.torch_threads, int) or not 1 <= self.torch_threads <= 256):
+        if self.torch_threads is not None and (
+            not isinstance(self.torch_threads, int) or not 1 <= self.torch_threads <= 256
+        ):
             raise BenchError(f"torch_threads must be a positive integer, got {self.torch_threads!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise BenchError(f"seed must be a non-negative integer, got {self.seed!r}")

@@ -78,7 +78,9 @@ def _vec3(v: np.ndarray, what: str, unit: bool = False) -> np.ndarray:
     return v
 
 
-def _first_hit(mesh: trimesh.Trimesh, normals: np.ndarray, origin: np.ndarray, direction: np.ndarray) -> tuple[float, float]:
+def _first_hit(
+    mesh: trimesh.Trimesh, normals: np.ndarray, origin: np.ndarray, direction: np.ndarray
+) -> tuple[float, float]:
     """(distance, normal·direction) of the ray's first hit on ``mesh``; (inf, 0) on a miss.
 
     normal·direction < 0 means the ray enters the body there (``normals`` point outward).
@@ -89,7 +91,9 @@ def _first_hit(mesh: trimesh.Trimesh, normals: np.ndarray, origin: np.ndarray, d
     return float((loc[0] - origin) @ direction), float(normals[tri[0]] @ direction)
 
 
-def skin_contact(surface: BodySurface, point: np.ndarray, direction: np.ndarray, max_push: float = MAX_PUSH) -> SkinContact:
+def skin_contact(
+    surface: BodySurface, point: np.ndarray, direction: np.ndarray, max_push: float = MAX_PUSH
+) -> SkinContact:
     """Where ``point``, moved along the line with inward ``direction``, touches the skin of ``surface``.
 
     The trunk is searched first (the novice lifts an arm off the chest), then the whole body (where
@@ -105,7 +109,10 @@ def skin_contact(surface: BodySurface, point: np.ndarray, direction: np.ndarray,
     """
     p = _vec3(point, "point")
     u = _vec3(direction, "direction", unit=True)
-    meshes = ((surface.mesh, surface.face_normals), (surface.full, surface.outward * np.asarray(surface.full.face_normals)))
+    meshes = (
+        (surface.mesh, surface.face_normals),
+        (surface.full, surface.outward * np.asarray(surface.full.face_normals)),
+    )
     for sign, method in ((1.0, "forward"), (-1.0, "backward")):
         d = sign * u
         for mesh, normals in meshes:
@@ -169,7 +176,9 @@ class GuidedProbe:
         return self.T_world_probe[:3, 3].copy()
 
 
-def simulate_novice(surface: BodySurface, target: ProbeTarget, novice: NoviceConfig, rng: np.random.Generator) -> GuidedProbe:
+def simulate_novice(
+    surface: BodySurface, target: ProbeTarget, novice: NoviceConfig, rng: np.random.Generator
+) -> GuidedProbe:
     """A novice following the overlay of the predicted ``target`` on the true skin, with compliance error.
 
     Steps: move the probe along the push line onto the true skin (:func:`skin_contact`); slip along
@@ -192,7 +201,9 @@ def simulate_novice(surface: BodySurface, target: ProbeTarget, novice: NoviceCon
     slip = novice.position_sd * (g[0] * t1 + g[1] * t2)
     q, _ = surface.closest((contact.point + slip)[None])
     local_axis = np.array([np.cos(axis_angle), np.sin(axis_angle), 0.0])
-    R_comp = Rotation.from_rotvec(novice.tilt_sd * g[2] * local_axis) * Rotation.from_rotvec([0.0, 0.0, novice.spin_sd * g[3]])
+    R_comp = Rotation.from_rotvec(novice.tilt_sd * g[2] * local_axis) * Rotation.from_rotvec(
+        [0.0, 0.0, novice.spin_sd * g[3]]
+    )
     R = R_pred @ R_comp.as_matrix()
     out = np.eye(4)
     out[:3, :3] = R

@@ -30,13 +30,18 @@ import numpy as np
 import trimesh
 
 from pipeline.benchmark.real_data import COARSE_OF_PART, RealCase
-from pipeline.body import COARSE_PARTS
-from pipeline.body import PART_INDEX
+from pipeline.body import COARSE_PARTS, PART_INDEX
 from pipeline.registration import RegistrationConfig, RegistrationError, register
 from pipeline.registration.visibility import surface_distance
 
 #: The issue's targets on the development persons (real data).
-TARGETS = {"scan_mesh_median_mm": 12.0, "torso_median_mm": 10.0, "part_agreement": 0.85, "backward_fits": 0, "unflagged_bad_fits": 0}
+TARGETS = {
+    "scan_mesh_median_mm": 12.0,
+    "torso_median_mm": 10.0,
+    "part_agreement": 0.85,
+    "backward_fits": 0,
+    "unflagged_bad_fits": 0,
+}
 BAD_FIT_MM = 30.0  # a fit with a scan→mesh median above this must be flagged
 BACKWARD_DEG = 90.0
 _TORSO = (PART_INDEX["upper_torso"], PART_INDEX["lower_torso"])
@@ -74,7 +79,9 @@ def score_case(case: RealCase, config: RegistrationConfig = RegistrationConfig()
     try:
         result = register(case.capture, config)
     except RegistrationError as e:
-        return RealScore(case.name, case.variant, None, None, None, None, None, True, (str(e),), time.perf_counter() - t, str(e))
+        return RealScore(
+            case.name, case.variant, None, None, None, None, None, True, (str(e),), time.perf_counter() - t, str(e)
+        )
     seconds = time.perf_counter() - t
     mesh = trimesh.Trimesh(result.body.vertices, result.body.faces, process=False)
     dist, tri = surface_distance(mesh, case.points)
@@ -87,11 +94,19 @@ def score_case(case: RealCase, config: RegistrationConfig = RegistrationConfig()
     facing = float(np.degrees(np.arccos(np.clip(fitted @ anterior, -1.0, 1.0))))
     quality = result.quality or {"ok": True, "reasons": []}
     return RealScore(
-        case.name, case.variant, result.posture,
-        1000 * float(np.median(dist)), 1000 * float(np.median(dist[torso])) if torso.any() else None,
-        float(agree.mean()) if labelled.any() else None, facing,
-        not quality["ok"], tuple(quality["reasons"]), seconds, None, result.quality,
-    )  # fmt: skip
+        case.name,
+        case.variant,
+        result.posture,
+        1000 * float(np.median(dist)),
+        1000 * float(np.median(dist[torso])) if torso.any() else None,
+        float(agree.mean()) if labelled.any() else None,
+        facing,
+        not quality["ok"],
+        tuple(quality["reasons"]),
+        seconds,
+        None,
+        result.quality,
+    )
 
 
 def run_real(
@@ -119,7 +134,7 @@ def summarize_real(scores: list[RealScore]) -> dict[str, Any]:
             values = [getattr(r, key) for r in done if getattr(r, key) is not None]
             return float(np.median(values)) if values else None
 
-        summary = {
+        summary: dict[str, Any] = {
             "cases": len(rows),
             "refused": len(rows) - len(done),
             "scan_mesh_median_mm": med("scan_mesh_median_mm"),
@@ -137,14 +152,19 @@ def summarize_real(scores: list[RealScore]) -> dict[str, Any]:
         summary["targets"] = {
             "scan_mesh_median_mm": _le(summary["scan_mesh_median_mm"], TARGETS["scan_mesh_median_mm"]),
             "torso_median_mm": _le(summary["torso_median_mm"], TARGETS["torso_median_mm"]),
-            "part_agreement": summary["part_agreement"] is not None and summary["part_agreement"] >= TARGETS["part_agreement"],
+            "part_agreement": summary["part_agreement"] is not None
+            and summary["part_agreement"] >= TARGETS["part_agreement"],
             "backward_fits": summary["backward_fits"] == 0,
             "unflagged_bad_fits": summary["unflagged_bad_fits"] == 0,
         }
         return summary
 
     variants = sorted({r.variant for r in scores})
-    return {"data": "real (SegFit EgoBody development recordings)", "all": block(scores), **{v: block([r for r in scores if r.variant == v]) for v in variants}}
+    return {
+        "data": "real (SegFit EgoBody development recordings)",
+        "all": block(scores),
+        **{v: block([r for r in scores if r.variant == v]) for v in variants},
+    }
 
 
 def _le(value: float | None, limit: float) -> bool:
@@ -178,7 +198,8 @@ def real_report_markdown(summary: dict[str, Any], scores: list[RealScore]) -> st
         f"Coarse parts: {', '.join(COARSE_PARTS)}. A fit is bad above {BAD_FIT_MM:.0f} mm scan→mesh median;",
         f"backward when its pelvis faces more than {BACKWARD_DEG:.0f}° from the truth.",
         "",
-        "| variant | cases | refused | scan→mesh mm | torso mm | part agreement | backward | bad | bad unflagged | flagged | s (median) |",
+        "| variant | cases | refused | scan→mesh mm | torso mm | part agreement | backward | bad | bad unflagged "
+        "| flagged | s (median) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key in [k for k in summary if k not in ("data",)]:
@@ -186,9 +207,12 @@ def real_report_markdown(summary: dict[str, Any], scores: list[RealScore]) -> st
         t = b["targets"]
         mark = lambda ok: "✓" if ok else "✗"  # noqa: E731
         lines.append(
-            f"| {key} | {b['cases']} | {b['refused']} | {_fmt(b['scan_mesh_median_mm'])} {mark(t['scan_mesh_median_mm'])} "
-            f"| {_fmt(b['torso_median_mm'])} {mark(t['torso_median_mm'])} | {_fmt(b['part_agreement'], 3)} {mark(t['part_agreement'])} "
-            f"| {b['backward_fits']} {mark(t['backward_fits'])} | {b['bad_fits']} | {b['unflagged_bad_fits']} {mark(t['unflagged_bad_fits'])} "
+            f"| {key} | {b['cases']} | {b['refused']} "
+            f"| {_fmt(b['scan_mesh_median_mm'])} {mark(t['scan_mesh_median_mm'])} "
+            f"| {_fmt(b['torso_median_mm'])} {mark(t['torso_median_mm'])} "
+            f"| {_fmt(b['part_agreement'], 3)} {mark(t['part_agreement'])} "
+            f"| {b['backward_fits']} {mark(t['backward_fits'])} | {b['bad_fits']} "
+            f"| {b['unflagged_bad_fits']} {mark(t['unflagged_bad_fits'])} "
             f"| {b['flagged']} | {_fmt(b['median_seconds'])} |"
         )
     lines += [
@@ -202,10 +226,20 @@ def real_report_markdown(summary: dict[str, Any], scores: list[RealScore]) -> st
     for s in scores:
         why = "; ".join(s.reasons)[:160].replace("|", "/")
         lines.append(
-            f"| {s.name} | {s.posture or 'refused'} | {_fmt(s.scan_mesh_median_mm)} | {_fmt(s.torso_median_mm)} | {_fmt(s.part_agreement, 2)} "
+            f"| {s.name} | {s.posture or 'refused'} | {_fmt(s.scan_mesh_median_mm)} | {_fmt(s.torso_median_mm)} "
+            f"| {_fmt(s.part_agreement, 2)} "
             f"| {_fmt(s.facing_error_deg, 0)} | {'yes' if s.flagged else 'no'} | {why} |"
         )
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["BAD_FIT_MM", "RealScore", "TARGETS", "real_report_markdown", "run_real", "score_case", "summarize_real", "write_real_report"]
+__all__ = [
+    "BAD_FIT_MM",
+    "RealScore",
+    "TARGETS",
+    "real_report_markdown",
+    "run_real",
+    "score_case",
+    "summarize_real",
+    "write_real_report",
+]

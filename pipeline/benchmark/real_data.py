@@ -42,6 +42,7 @@ SCENE_RADIUS = 1.3  # m, horizontal radius of the scene kept around a person (a 
 BELOW_OUTLINE = 0.06  # m: mattress top below the lowest solid point of a face-up person (the rest of the trunk's depth)
 _MATTRESS_SPACING = 0.01  # m
 
+# fmt: off
 #: SMPL-X part ids (SegFit's labels 100–125, Mixamo-style names) -> PIPG part names.
 SMPLX_PARTS: Mapping[int, str] = {
     100: "right_hand", 101: "right_thigh", 102: "left_upper_arm", 103: "head", 104: "head", 105: "head",
@@ -49,7 +50,8 @@ SMPLX_PARTS: Mapping[int, str] = {
     111: "upper_torso", 112: "upper_torso", 113: "right_foot", 114: "right_upper_arm", 115: "left_hand",
     116: "right_calf", 117: "right_hand", 118: "left_forearm", 119: "right_forearm", 120: "neck",
     121: "right_foot", 122: "lower_torso", 123: "left_thigh", 124: "left_hand", 125: "lower_torso",
-}  # fmt: skip
+}
+# fmt: on
 #: PIPG part index -> coarse part index (order of COARSE_PARTS).
 COARSE_OF_PART = np.array(
     [next(i for i, parts in enumerate(COARSE_PARTS.values()) if name in parts) for name in PART_INDEX]
@@ -126,9 +128,15 @@ class RealCase:
 class _NumpyOnly(pickle.Unpickler):
     """Unpickles plain containers and numpy arrays only: a truth file cannot run code."""
 
-    _ALLOWED = {("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
-                ("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.multiarray", "scalar"),
-                ("numpy._core.multiarray", "scalar"), ("_codecs", "encode")}  # fmt: skip
+    _ALLOWED = {
+        ("numpy.core.multiarray", "_reconstruct"),
+        ("numpy._core.multiarray", "_reconstruct"),
+        ("numpy", "ndarray"),
+        ("numpy", "dtype"),
+        ("numpy.core.multiarray", "scalar"),
+        ("numpy._core.multiarray", "scalar"),
+        ("_codecs", "encode"),
+    }
 
     def find_class(self, module: str, name: str):  # noqa: ANN201 - pickle's signature
         if (module, name) not in self._ALLOWED:
@@ -170,8 +178,16 @@ def read_scan_ply(path: Path) -> dict[str, np.ndarray]:
                 break
         if "format binary_little_endian 1.0" not in header:
             raise RealDataError(f"{path}: expected a binary little-endian PLY")
-        types = {"float": "<f4", "double": "<f8", "uchar": "u1", "char": "i1", "ushort": "<u2", "short": "<i2",
-                 "uint": "<u4", "int": "<i4"}  # fmt: skip
+        types = {
+            "float": "<f4",
+            "double": "<f8",
+            "uchar": "u1",
+            "char": "i1",
+            "ushort": "<u2",
+            "short": "<i2",
+            "uint": "<u4",
+            "int": "<i4",
+        }
         count, fields = 0, []
         for text in header:
             parts = text.split()
@@ -198,10 +214,10 @@ def load_persons(scan_path: Path) -> list[Person]:
     rgb = np.column_stack([fields["red"], fields["green"], fields["blue"]]).astype(np.uint8)
     inst, label = fields["inst_label"].astype(int), fields["label"].astype(int)
     truths = {}
-    for role in ("camera_wearer", "interactee"):
-        path = scan_path.parent.parent / "truths" / f"{role}_{scan_path.stem}.pkl"
+    for wearer_or_interactee in ("camera_wearer", "interactee"):
+        path = scan_path.parent.parent / "truths" / f"{wearer_or_interactee}_{scan_path.stem}.pkl"
         if path.exists():
-            truths[role] = _load_truth(path)
+            truths[wearer_or_interactee] = _load_truth(path)
     lut = np.full(256, -1)
     for k, name in SMPLX_PARTS.items():
         lut[k] = PART_INDEX[name]
@@ -217,11 +233,18 @@ def load_persons(scan_path: Path) -> list[Person]:
         R = Rotation.from_rotvec(np.asarray(truths[role]["global_orient"], float).reshape(3)).as_matrix()
         persons.append(
             Person(
-                scan=scan_path.stem, role=role, points=xyz[sel], colors=rgb[sel], parts=lut[label[sel]],
-                scene=xyz, scene_colors=rgb, anterior=R[:, 2], cranial=R[:, 1],
+                scan=scan_path.stem,
+                role=role,
+                points=xyz[sel],
+                colors=rgb[sel],
+                parts=lut[label[sel]],
+                scene=xyz,
+                scene_colors=rgb,
+                anterior=R[:, 2],
+                cranial=R[:, 1],
                 translation=np.asarray(truths[role]["transl"], float).reshape(3),
             )
-        )  # fmt: skip
+        )
     return persons
 
 
@@ -240,7 +263,9 @@ def upright_case(person: Person) -> RealCase:
     centre = transform_points(T, np.median(person.points, axis=0)[None])[0]
     keep = np.linalg.norm((scene - centre)[:, :2], axis=1) < SCENE_RADIUS
     capture = _capture(scene[keep], person.scene_colors[keep], T[:3, 3], T, person, "upright")
-    return RealCase(f"{person.name}/upright", "upright", capture, T, person, transform_points(T, person.points), person.parts)
+    return RealCase(
+        f"{person.name}/upright", "upright", capture, T, person, transform_points(T, person.points), person.parts
+    )
 
 
 def lying_case(person: Person) -> RealCase:
@@ -301,9 +326,16 @@ def _hidden_by(occluder: np.ndarray, points: np.ndarray, sensor: np.ndarray, pix
 
 
 def _capture(points, colors, sensor, T, person: Person, variant: str) -> Capture:
-    cloud = PointCloud(points=points.astype(np.float32), colors=colors, sensor_origins=np.asarray(sensor, np.float32)[None])
+    cloud = PointCloud(
+        points=points.astype(np.float32), colors=colors, sensor_origins=np.asarray(sensor, np.float32)[None]
+    )
     meta = {
-        "real_data": {"source": "SegFit EgoBody example (Kinect)", "scan": person.scan, "person": person.role, "variant": variant},
+        "real_data": {
+            "source": "SegFit EgoBody example (Kinect)",
+            "scan": person.scan,
+            "person": person.role,
+            "variant": variant,
+        },
         "T_world_file": T.tolist(),
     }
     return Capture(views=(), pointcloud=cloud, metadata=meta)

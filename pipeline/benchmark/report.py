@@ -84,14 +84,17 @@ def _read(path: str) -> str:
 def environment() -> dict[str, Any]:
     """The machine and the versions the figures were measured with."""
     cpuinfo = _read("/proc/cpuinfo")
-    model = next((ln.split(":", 1)[1].strip() for ln in cpuinfo.splitlines() if ln.startswith("model name")), platform.processor())
+    model = next(
+        (ln.split(":", 1)[1].strip() for ln in cpuinfo.splitlines() if ln.startswith("model name")),
+        platform.processor(),
+    )
     mem = next((ln for ln in _read("/proc/meminfo").splitlines() if ln.startswith("MemTotal")), "")
     ram_gib = int(mem.split()[1]) / 1024**2 if mem else None
     try:
         affinity = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         affinity = None
-    versions = {"python": platform.python_version()}
+    versions: dict[str, str | None] = {"python": platform.python_version()}
     for pkg in ("pipg", "torch", "numpy", "scipy", "anny", "trimesh", "embreex", "matplotlib"):
         try:
             versions[pkg] = metadata.version(pkg)
@@ -181,7 +184,18 @@ def table1_markdown(summary: Summary) -> str:
 
 def table2_markdown(summary: Summary) -> str:
     """The paper's Table 2 (ablation) with ours beside it, plus e_utility and torso angles."""
-    header = ["Metrics e_pos", "n (e_depth / e_anatomy)", "Depth & surface", "paper", "Anatomy", "paper", "e_utility", "torso tilt (°)", "torso spin (°)", "torso surface"]
+    header = [
+        "Metrics e_pos",
+        "n (e_depth / e_anatomy)",
+        "Depth & surface",
+        "paper",
+        "Anatomy",
+        "paper",
+        "e_utility",
+        "torso tilt (°)",
+        "torso spin (°)",
+        "torso surface",
+    ]
     rows = []
     for r in summary.table2:
         rows.append(
@@ -204,7 +218,9 @@ def table2_markdown(summary: Summary) -> str:
 def targets_markdown(summary: Summary) -> str:
     rows = []
     for t in summary.targets:
-        measured = "—" if t.measured is None else (f"{t.measured:.0f}" if t.unit == "runs" else f"{t.measured:.2f} {t.unit}")
+        measured = (
+            "—" if t.measured is None else (f"{t.measured:.0f}" if t.unit == "runs" else f"{t.measured:.2f} {t.unit}")
+        )
         if t.measured is None and t.note and t.passed is not None:
             measured = t.note
         verdict = {True: "**PASS**", False: "**FAIL**", None: "not measured"}[t.passed]
@@ -240,7 +256,15 @@ def _memory_markdown(summary: Summary, modes: Sequence[str]) -> str:
         ]
         for m in modes
     ]
-    return _table(["Mode", "RSS peak during registration, max (GiB)", "RSS increase per registration, median (GiB)", "… max (GiB)"], rows)
+    return _table(
+        [
+            "Mode",
+            "RSS peak during registration, max (GiB)",
+            "RSS increase per registration, median (GiB)",
+            "… max (GiB)",
+        ],
+        rows,
+    )
 
 
 def markdown(run: CohortRun, summary: Summary, context: Mapping[str, Any], figures: Sequence[str] = ()) -> str:
@@ -257,9 +281,11 @@ def markdown(run: CohortRun, summary: Summary, context: Mapping[str, Any], figur
         f"- Date: {context.get('created', '')}",
         f"- Command: `{context.get('command', '')}`",
         f"- Cohort: {len(run.subjects)} subjects × {len(cfg.postures)} postures ({', '.join(cfg.postures)}) = "
-        f"{counts['cases']} cases; modes {', '.join(cfg.modes)}; seed {cfg.seed}; simulator preset `{cfg.synth_preset}`",
+        f"{counts['cases']} cases; modes {', '.join(cfg.modes)}; seed {cfg.seed}; "
+        f"simulator preset `{cfg.synth_preset}`",
         f"- Duration: {run.wall_seconds:.0f} s; peak memory (process RSS) {run.peak_rss / GIB:.2f} GiB",
-        f"- Failed: {counts['failed_cases']} of {counts['cases']} cases before registration (simulation or ground truth); "
+        f"- Failed: {counts['failed_cases']} of {counts['cases']} cases before registration "
+        "(simulation or ground truth); "
         "runs failed per mode (those included): "
         + ", ".join(f"{m} {counts['failed_runs'][m]}/{counts['runs'][m]}" for m in cfg.modes),
         "",
@@ -283,7 +309,8 @@ def markdown(run: CohortRun, summary: Summary, context: Mapping[str, Any], figur
         "",
         "## Runtime per stage",
         "",
-        f"Simulation per case: median {_num(summary.runtime['synth_seconds']['median'])} s (not part of the registration). "
+        f"Simulation per case: median {_num(summary.runtime['synth_seconds']['median'])} s "
+        "(not part of the registration). "
         + (
             f"1-minute load average at start / end: {run.load_average[0]:.2f} / {run.load_average[1]:.2f} on "
             f"{env.get('cpus_available') or env.get('cpu_count')} CPUs (other work on the machine slows these timings)."
@@ -304,7 +331,13 @@ def markdown(run: CohortRun, summary: Summary, context: Mapping[str, Any], figur
     ]
     lines += ["## Failures", ""]
     if summary.failures:
-        lines += [_table(["Case", "Mode", "Error"], [[f["case"], f["mode"], f["error"].replace("|", "\\|")[:300]] for f in summary.failures]), ""]
+        lines += [
+            _table(
+                ["Case", "Mode", "Error"],
+                [[f["case"], f["mode"], f["error"].replace("|", "\\|")[:300]] for f in summary.failures],
+            ),
+            "",
+        ]
     else:
         lines += ["None: every case simulated and every registration ran.", ""]
     missing = {m: n for m, n in counts["missing_planes"].items() if n}
@@ -321,7 +354,15 @@ def markdown(run: CohortRun, summary: Summary, context: Mapping[str, Any], figur
         _table(
             ["Subject", "Sex", "Height (m)", "Mass (kg)", "BMI", "Band", "Synth seed"],
             [
-                [s.label, s.sex, f"{s.height_m:.2f}", f"{s.mass_kg:.0f}", f"{s.bmi:.1f}", s.band + ("" if s.stratum_met else " (stratum not met)"), str(s.synth_seed)]
+                [
+                    s.label,
+                    s.sex,
+                    f"{s.height_m:.2f}",
+                    f"{s.mass_kg:.0f}",
+                    f"{s.bmi:.1f}",
+                    s.band + ("" if s.stratum_met else " (stratum not met)"),
+                    str(s.synth_seed),
+                ]
                 for s in run.subjects
             ],
         ),
@@ -370,7 +411,16 @@ def markdown(run: CohortRun, summary: Summary, context: Mapping[str, Any], figur
         "## Machine, versions, configuration",
         "",
         "```json",
-        json.dumps(json_safe({"environment": env, "config": cfg.to_json(), **{k: v for k, v in context.items() if k not in ("environment",)}}), indent=1),
+        json.dumps(
+            json_safe(
+                {
+                    "environment": env,
+                    "config": cfg.to_json(),
+                    **{k: v for k, v in context.items() if k not in ("environment",)},
+                }
+            ),
+            indent=1,
+        ),
         "```",
         "",
     ]
@@ -386,7 +436,12 @@ def _boxes(ax, groups: Mapping[str, Sequence[float]], title: str, ylabel: str, r
         ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
     else:
         ax.boxplot([groups[k] for k in names], showmeans=True)
-        ax.set_xticks(range(1, len(names) + 1), names, rotation=45 if len(names) > 5 else 0, ha="right" if len(names) > 5 else "center")
+        ax.set_xticks(
+            range(1, len(names) + 1),
+            names,
+            rotation=45 if len(names) > 5 else 0,
+            ha="right" if len(names) > 5 else "center",
+        )
     if reference is not None:
         ax.axhline(reference, color="tab:red", linestyle="--", linewidth=1, label="paper mean (All)")
         ax.legend(loc="upper right", fontsize=8)
@@ -404,10 +459,15 @@ def write_figures(summary: Summary, out: Path) -> tuple[Path, ...]:
 
     paths = []
     mode = summary.table1_mode or ""
-    for name, groups, by in (("boxplot_subjects.png", summary.per_subject, "subject"), ("boxplot_planes.png", summary.per_plane, "scan plane")):
+    for name, groups, by in (
+        ("boxplot_subjects.png", summary.per_subject, "subject"),
+        ("boxplot_planes.png", summary.per_plane, "scan plane"),
+    ):
         fig, axes = plt.subplots(1, len(METRICS), figsize=(5 * len(METRICS), 4.5), constrained_layout=True)
         for ax, metric in zip(axes, METRICS):
-            _boxes(ax, groups.get(metric, {}), f"{metric} per {by}", _METRIC_LABELS[metric], PAPER_TABLE1["all"][metric][0])
+            _boxes(
+                ax, groups.get(metric, {}), f"{metric} per {by}", _METRIC_LABELS[metric], PAPER_TABLE1["all"][metric][0]
+            )
         fig.suptitle(f"SIMULATION — {mode} registration: errors per {by} (box: quartiles, orange: median, ▲: mean)")
         fig.savefig(out / name, dpi=110)
         plt.close(fig)
@@ -415,10 +475,12 @@ def write_figures(summary: Summary, out: Path) -> tuple[Path, ...]:
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.5), constrained_layout=True)
     order = [m for m in ("rgb_only", "icp_only", "full") if m in summary.per_mode.get("e_depth", {})]
     for ax, metric in zip(axes, ("e_depth", "e_anatomy")):
-        groups = {m: summary.per_mode[metric][m] for m in order}
-        _boxes(ax, groups, f"{metric} per registration mode", _METRIC_LABELS[metric])
+        by_mode = {m: summary.per_mode[metric][m] for m in order}
+        _boxes(ax, by_mode, f"{metric} per registration mode", _METRIC_LABELS[metric])
         for i, m in enumerate(order):
-            ax.plot([i + 0.75, i + 1.25], [PAPER_TABLE2[m][metric][0]] * 2, color="tab:red", linestyle="--", linewidth=1)
+            ax.plot(
+                [i + 0.75, i + 1.25], [PAPER_TABLE2[m][metric][0]] * 2, color="tab:red", linestyle="--", linewidth=1
+            )
     fig.suptitle("SIMULATION — ablation (box: quartiles, orange: median, ▲: mean; red dashes: the paper's means)")
     fig.savefig(out / "boxplot_modes.png", dpi=110)
     plt.close(fig)

@@ -212,10 +212,11 @@ def _runtime(run: CohortRun) -> dict[str, Any]:
 def _memory(run: CohortRun) -> dict[str, Any]:
     out: dict[str, Any] = {"peak_rss_gib": run.peak_rss / GIB}
     for mode in run.config.modes:
-        runs = [m for c in run.cases if (m := c.mode(mode)) is not None and m.rss_peak is not None]
-        inc = [(m.rss_peak - m.rss_start) / GIB for m in runs if m.rss_start is not None]
+        rss = [(m.rss_peak, m.rss_start) for c in run.cases if (m := c.mode(mode)) is not None]
+        peaks = [peak for peak, _ in rss if peak is not None]
+        inc = [(peak - start) / GIB for peak, start in rss if peak is not None and start is not None]
         out[mode] = {
-            "rss_peak_gib": Stat.of(m.rss_peak / GIB for m in runs).to_json(),  # type: ignore[operator]
+            "rss_peak_gib": Stat.of(peak / GIB for peak in peaks).to_json(),
             "rss_increase_gib": Stat.of(inc).to_json(),
         }
     return out
@@ -235,22 +236,35 @@ def _targets(run: CohortRun, table2: tuple[Row, ...], failures: int) -> tuple[Ta
         return float(np.mean(xs)) if len(xs) else None
 
     excluded = f"{failures} failed run(s) excluded" if failures else ""
-    load = (
-        f"; load average {run.load_average[0]:.1f} → {run.load_average[1]:.1f}" if run.load_average else ""
-    ) + (f"; torch threads {run.torch_threads}" if run.torch_threads else "")
+    load = f"; load average {run.load_average[0]:.1f} → {run.load_average[1]:.1f}" if run.load_average else ""
+    load += f"; torch threads {run.torch_threads}" if run.torch_threads else ""
     out = [
-        _target("Full registration median runtime", float(np.median([m.seconds for m in full])) if full else None, 5.0, "s",
-                f"wall time of register() (registration, anatomy, guidance) on this machine{load}"),
+        _target(
+            "Full registration median runtime",
+            float(np.median([m.seconds for m in full])) if full else None,
+            5.0,
+            "s",
+            f"wall time of register() (registration, anatomy, guidance) on this machine{load}",
+        ),
         _target("Peak memory (process RSS)", run.peak_rss / GIB, 2.0, "GiB", "whole benchmark process"),
-        _target("e_depth mean (full)", mean(_mm(full_scores, "e_depth")), 10.0, "mm", f"paper 15.0 mm. {excluded}".strip()),
-        _target("e_anatomy mean from registration alone (full)", mean(_mm(full_scores, "e_anatomy")), 15.0, "mm", excluded),
+        _target(
+            "e_depth mean (full)", mean(_mm(full_scores, "e_depth")), 10.0, "mm", f"paper 15.0 mm. {excluded}".strip()
+        ),
+        _target(
+            "e_anatomy mean from registration alone (full)", mean(_mm(full_scores, "e_anatomy")), 15.0, "mm", excluded
+        ),
         _target("Torso tilt mean (full)", mean([np.rad2deg(m.torso_tilt) for m in full]), 5.0, "°", "paper 8.79°"),
         _target("Torso spin mean (full)", mean([np.rad2deg(m.torso_spin) for m in full]), 4.0, "°", "paper 5.65°"),
     ]
     out.append(
-        _target("Torso surface distance mean (full)", mean([m.torso_surface * 1000.0 for m in full]), 10.0, "mm",
-                "mean symmetric distance between the fitted and the true torso (registration issue's target)")
-    )  # fmt: skip
+        _target(
+            "Torso surface distance mean (full)",
+            mean([m.torso_surface * 1000.0 for m in full]),
+            10.0,
+            "mm",
+            "mean symmetric distance between the fitted and the true torso (registration issue's target)",
+        )
+    )
     for metric, label in (("e_depth", "e_depth"), ("surface", "torso surface distance")):
         by_mode = {r.key: r.ours[metric].mean for r in table2}
         name = f"Ablation ordering of {label} mean"
@@ -279,7 +293,9 @@ def summarize(run: CohortRun) -> Summary:
         "cases": len(run.cases),
         "failed_cases": sum(not c.ok for c in run.cases),
         "runs": {mode: sum(c.mode(mode) is not None for c in run.cases) for mode in run.config.modes},
-        "failed_runs": {mode: sum(not (m := c.mode(mode)).ok for c in run.cases if c.mode(mode)) for mode in run.config.modes},  # type: ignore[union-attr]
+        "failed_runs": {
+            mode: sum(not mr.ok for c in run.cases if (mr := c.mode(mode)) is not None) for mode in run.config.modes
+        },
         "scored_planes": {mode: len(_scores(_runs(run, mode))) for mode in run.config.modes},
         "missing_planes": {mode: sum(len(m.missing_planes) for _, m in _runs(run, mode)) for mode in run.config.modes},
         "contact_methods": {
@@ -287,7 +303,7 @@ def summarize(run: CohortRun) -> Summary:
             for mode in run.config.modes
         },
         "posture_misestimated": {
-            mode: sum(m.posture != c.spec.posture for c in run.cases if (m := c.mode(mode)) is not None and m.ok)
+            mode: sum(mr.posture != c.spec.posture for c in run.cases if (mr := c.mode(mode)) is not None and mr.ok)
             for mode in run.config.modes
         },
     }

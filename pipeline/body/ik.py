@@ -29,7 +29,12 @@ LIMB_SEGMENTS: Mapping[str, tuple[str, str]] = {
     "left_knee": ("left_knee", "left_ankle"),
     "right_knee": ("right_knee", "right_ankle"),
 }
-_PARENT = {"left_elbow": "left_shoulder", "right_elbow": "right_shoulder", "left_knee": "left_hip", "right_knee": "right_hip"}
+_PARENT = {
+    "left_elbow": "left_shoulder",
+    "right_elbow": "right_shoulder",
+    "left_knee": "left_hip",
+    "right_knee": "right_hip",
+}
 
 
 def rotation_between(a: np.ndarray, b: np.ndarray) -> Rotation:

@@ -250,10 +250,13 @@ class BodyModel(abc.ABC):
         if params.pose.shape != (B, len(POSE_JOINTS), 3):
             raise BodyModelError(f"pose must have shape ({B}, {len(POSE_JOINTS)}, 3), got {tuple(params.pose.shape)}")
         if params.shape.shape != (B, len(self.shape_names)):
-            raise BodyModelError(f"shape must have shape ({B}, {len(self.shape_names)}), got {tuple(params.shape.shape)}")
+            raise BodyModelError(
+                f"shape must have shape ({B}, {len(self.shape_names)}), got {tuple(params.shape.shape)}"
+            )
         if params.local_shape.shape != (B, len(self.local_shape_names)):
             raise BodyModelError(
-                f"local_shape must have shape ({B}, {len(self.local_shape_names)}), got {tuple(params.local_shape.shape)}"
+                f"local_shape must have shape ({B}, {len(self.local_shape_names)}), "
+                f"got {tuple(params.local_shape.shape)}"
             )
         v, j = self._posed_in_body_frame(
             params.pose.to(self.dtype), params.shape.to(self.dtype), params.local_shape.to(self.dtype)

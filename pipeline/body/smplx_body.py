@@ -25,6 +25,7 @@ from pipeline.errors import BodyModelError
 SMPLX_DIR_VARIABLE = "PIPG_SMPLX_DIR"
 SMPLX_URL = "https://smpl-x.is.tue.mpg.de"
 
+# fmt: off
 #: SMPL-X's 55 joints (body 0-21, jaw, eyes, 15 per hand).
 SMPLX_JOINTS: tuple[str, ...] = (
     "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",
@@ -33,7 +34,8 @@ SMPLX_JOINTS: tuple[str, ...] = (
     "left_wrist", "right_wrist", "jaw", "left_eye", "right_eye",
     *(f"left_hand_{i}" for i in range(15)),
     *(f"right_hand_{i}" for i in range(15)),
-)  # fmt: skip
+)
+# fmt: on
 _POSE_JOINTS = {
     "spine_lower": "spine1",
     "spine_middle": "spine2",

@@ -78,7 +78,9 @@ def spin_error(R_a: np.ndarray, R_b: np.ndarray, n_thorax: np.ndarray) -> float:
         x = x - (x @ n) * n
         norm = np.linalg.norm(x)
         if norm < 1e-6:
-            raise GuidanceError(f"the view-plane normal of {what} is perpendicular to the thoracic plane; spin is undefined")
+            raise GuidanceError(
+                f"the view-plane normal of {what} is perpendicular to the thoracic plane; spin is undefined"
+            )
         xs.append(x / norm)
     return _angle(xs[0], xs[1])
 

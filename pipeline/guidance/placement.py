@@ -182,13 +182,13 @@ class _Placer:
             raise GuidanceError(f"the skeleton has no landmark {name!r} (backend {self.sk.backend!r})") from None
 
     def site(self, rule: ScanPlaneRule) -> np.ndarray:
-        return sum(w * self.landmark(n) for n, w in rule.landmarks)
+        return sum((w * self.landmark(n) for n, w in rule.landmarks), np.zeros(3))
 
     def normal(self, rule: ScanPlaneRule) -> np.ndarray:
         """Outward thoracic normal at the rule's site: the weighted mean of its landmarks' normals."""
         for n, _ in rule.landmarks:
             self.landmark(n)
-        return normalize(sum(w * self.sk.normal_of(n) for n, w in rule.landmarks))
+        return normalize(sum((w * self.sk.normal_of(n) for n, w in rule.landmarks), np.zeros(3)))
 
     def project(self, p: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, bool]:
         """Skin point above landmark ``p`` along the outward thoracic normal ``n``, and whether the ray hit.
@@ -248,6 +248,7 @@ class _Placer:
                 tn = np.linalg.norm(t)
                 b = n_in if tn < 1e-9 else np.cos(rule.beam_tilt) * n_in + np.sin(rule.beam_tilt) * t / tn
         b = _limit_to_cone(normalize(b), -n_skin, MAX_BEAM_TO_SKIN_NORMAL)
+        assert rule.marker_toward is not None  # ScanPlaneRule: a rule that rotates no other pose has a marker aim
         m = self.aim(rule.marker_toward, contact)
         y = m - (m @ b) * b
         if np.linalg.norm(y) < 1e-6:  # marker aim along the beam: fall back on cephalad

@@ -50,8 +50,8 @@ Postures beyond the paper's (the rules' ``postures``/``not_offered``; docs/guida
   can be used. This allows for easy access to the front and back of the chest", and for an
   effusion "scan the bases of the lungs in the sitting or semi recumbent position" (pocus.sg,
   "Patient position"): the anterior and lateral BLUE points and the costophrenic point
-  (posterior axillary line) are offered. (Lichtenstein's PLAPS point proper is a supine construct, the probe pushed against
-  the bed; the rules' ``lung_*_cpa`` site is the anatomical lower lung border on the posterior
+  (posterior axillary line) are offered. (Lichtenstein's PLAPS point proper is a supine construct, the probe pushed
+  against the bed; the rules' ``lung_*_cpa`` site is the anatomical lower lung border on the posterior
   axillary line, which is free seated or standing.)
 - ``prone``: no cardiac window. The precordium, the epigastrium and the jugular notch lie
   against the bed; prone transthoracic echo has been reported only after repositioning the
@@ -342,7 +342,10 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
                 "point of maximal impulse (5th ICS, midclavicular); beam tilted ~30° toward the right shoulder; "
                 "marker toward the left axilla (2 o'clock)"
             ),
-            source="U of T PIE FoCUS (A4C): apex at the PMI, indicator to the left axilla, beam aimed at the right shoulder",
+            source=(
+                "U of T PIE FoCUS (A4C): apex at the PMI, indicator to the left axilla, "
+                "beam aimed at the right shoulder"
+            ),
             postures=_WINDOWS_FREE,
             not_offered=_CARDIAC_NOT_OFFERED,
         ),
@@ -395,7 +398,9 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
             beam_tilt=_deg(60.0),
             tilt_reference="thorax",
             marker_toward=LEFT_SHOULDER,
-            description="in the jugular notch; beam directed caudally behind the manubrium; marker toward the left shoulder",
+            description=(
+                "in the jugular notch; beam directed caudally behind the manubrium; marker toward the left shoulder"
+            ),
             source=(
                 "ASE comprehensive TTE guideline (2019), suprasternal window: transducer in the notch aimed "
                 "inferiorly, indicator toward the left shoulder"
@@ -413,8 +418,8 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
                 f"lung_{s}_lat",
                 ((f"lung_border_{side}_midaxillary", 1.0),),
                 f"{side} midaxillary line at the lower lung border (8th rib)",
-                _BLUE
-                + ": the phrenic point is where the lower edge of the lower hand (the diaphragm) meets the midaxillary line",
+                _BLUE + ": the phrenic point is where the lower edge of the lower hand (the diaphragm) meets "
+                "the midaxillary line",
                 _EVERY_POSTURE,
             )
         )
@@ -474,7 +479,7 @@ if tuple(_OMISSIONS) != PRESETS:  # the spec names the presets a request may cho
     raise GuidanceError(f"availability presets {list(_OMISSIONS)} differ from pipeline.spec.PRESETS {list(PRESETS)}")
 for _name, _by_posture in _OMISSIONS.items():
     if set(_by_posture) != set(POSTURES):
-        _missing = sorted(set(POSTURES) - set(_by_posture))
+        _missing = sorted(set(POSTURES).difference(_by_posture))
         raise GuidanceError(f"availability preset {_name!r} does not decide the postures {_missing}")
     for _posture, _planes in _by_posture.items():
         # A preset leaves out only views the rules offer there, each with a reason.
@@ -535,7 +540,10 @@ def rule_landmarks(planes: tuple[str, ...] = PLANES) -> frozenset[str]:
 def rule_lines(planes: tuple[str, ...] = PLANES) -> frozenset[str]:
     """Skeleton line names the rules of ``planes`` aim at (e.g. ``spine``)."""
     return frozenset(
-        a.line for p in planes for a in (RULES[p].beam_toward, RULES[p].marker_toward) if a is not None and a.line is not None
+        a.line
+        for p in planes
+        for a in (RULES[p].beam_toward, RULES[p].marker_toward)
+        if a is not None and a.line is not None
     )
 
 

@@ -164,6 +164,7 @@ def colors_to_uint8(name: str, values: np.ndarray, n: int) -> np.ndarray:
     if c.ndim != 2 or c.shape[0] != n or c.shape[1] not in (3, 4):
         raise CaptureError(f"{name}: colours must be an (N,3) or (N,4) array for {n} points, got shape {c.shape}")
     c = c[:, :3]
+    whole: np.ndarray | None
     if np.issubdtype(c.dtype, np.integer):
         whole = c
     elif np.issubdtype(c.dtype, np.floating) and np.all(np.isfinite(c)):
@@ -208,7 +209,9 @@ def _read_ply(path: Path, max_points: int) -> tuple[np.ndarray, np.ndarray | Non
     except Exception as e:  # trimesh raises assorted types for a damaged file
         raise CaptureError(f"{path.name}: not a readable PLY file ({e})") from None
     if vertices.shape != (n, 3):
-        raise CaptureError(f"{path.name}: header says {n} vertices but {vertices.shape[0] if vertices.ndim else 0} were read")
+        raise CaptureError(
+            f"{path.name}: header says {n} vertices but {vertices.shape[0] if vertices.ndim else 0} were read"
+        )
     colors = loaded.get("vertex_colors")
     if colors is not None:
         if np.asarray(colors).dtype == object:  # trimesh's result for ragged ASCII rows
@@ -270,10 +273,14 @@ def _read_npz(path: Path, max_points: int) -> tuple[np.ndarray, np.ndarray | Non
         raise CaptureError(f"{path.name}: cannot read ({e.strerror or e})") from None
     except Exception as e:  # numpy raises many types for a corrupt file
         raise CaptureError(f"{path.name}: not a readable .npz file ({e})") from None
-    if points.ndim != 2 or points.shape[1] != 3 or not (
-        np.issubdtype(points.dtype, np.floating) or np.issubdtype(points.dtype, np.integer)
+    if (
+        points.ndim != 2
+        or points.shape[1] != 3
+        or not (np.issubdtype(points.dtype, np.floating) or np.issubdtype(points.dtype, np.integer))
     ):
-        raise CaptureError(f"{path.name}: 'points' must be an (N,3) array of numbers, got shape {points.shape} dtype {points.dtype}")
+        raise CaptureError(
+            f"{path.name}: 'points' must be an (N,3) array of numbers, got shape {points.shape} dtype {points.dtype}"
+        )
     if len(points) > max_points:
         raise CaptureError(f"{path.name}: holds {len(points)} points; the limit is {max_points} (downsample it first)")
     if colors is not None:

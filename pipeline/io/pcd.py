@@ -39,20 +39,22 @@ def read_pcd(path: Path, max_points: int) -> tuple[np.ndarray, np.ndarray | None
     name = path.name
     try:
         with open(path, "rb") as f:
-            header = _read_header(f, name)
+            header, data = _read_header(f, name)
             n = _point_count(header, name)
             if n == 0:
                 raise CaptureError(f"{name}: holds no points")
             if n > max_points:
                 raise CaptureError(f"{name}: holds {n} points; the limit is {max_points} (downsample it first)")
             dtype, columns = _layout(header, name)
-            data = header["DATA"]
+            table: np.ndarray | dict[str, np.ndarray]
             if data == "ascii":
                 table = _read_ascii(f.read(), n, columns, name)
             elif data == "binary":
                 raw = f.read(n * dtype.itemsize)
                 if len(raw) < n * dtype.itemsize:
-                    raise CaptureError(f"{name}: truncated: {n} points need {n * dtype.itemsize} bytes of data, found {len(raw)}")
+                    raise CaptureError(
+                        f"{name}: truncated: {n} points need {n * dtype.itemsize} bytes of data, found {len(raw)}"
+                    )
                 table = np.frombuffer(raw, dtype=dtype, count=n)
             elif data == "binary_compressed":
                 raise CaptureError(
@@ -67,8 +69,9 @@ def read_pcd(path: Path, max_points: int) -> tuple[np.ndarray, np.ndarray | None
     return points, _colours(table, header["FIELDS"], n)
 
 
-def _read_header(f, name: str) -> dict[str, list[str] | str]:
-    header: dict[str, list[str] | str] = {}
+def _read_header(f, name: str) -> tuple[dict[str, list[str]], str]:
+    """The header's fields (key -> values) up to DATA, and the DATA mode, lower-cased."""
+    header: dict[str, list[str]] = {}
     for _ in range(_MAX_HEADER_LINES):
         line = f.readline()
         if not line:
@@ -78,13 +81,12 @@ def _read_header(f, name: str) -> dict[str, list[str] | str]:
             continue
         key, *values = text.split()
         if key == "DATA":
-            header["DATA"] = values[0].lower() if values else ""
-            return header
+            return header, values[0].lower() if values else ""
         header[key.upper()] = values
     raise CaptureError(f"{name}: not a PCD file (no DATA line in its header)")
 
 
-def _point_count(header: dict, name: str) -> int:
+def _point_count(header: dict[str, list[str]], name: str) -> int:
     try:
         if "POINTS" in header:
             return int(header["POINTS"][0])
@@ -93,7 +95,7 @@ def _point_count(header: dict, name: str) -> int:
         raise CaptureError(f"{name}: header needs POINTS (or WIDTH and HEIGHT) as integers") from None
 
 
-def _layout(header: dict, name: str) -> tuple[np.dtype, list[tuple[str, int]]]:
+def _layout(header: dict[str, list[str]], name: str) -> tuple[np.dtype, list[tuple[str, int]]]:
     """The binary record dtype, and (field name, column) of each field's first value in ASCII."""
     fields = header.get("FIELDS")
     if not fields:
@@ -111,7 +113,9 @@ def _layout(header: dict, name: str) -> tuple[np.dtype, list[tuple[str, int]]]:
             raise CaptureError(f"{name}: field {field!r} has an unsupported SIZE/TYPE/COUNT ({size} {kind} {count})")
         label = field if field != "_" else f"_pad{i}"  # PCL names every padding field "_"
         c = int(count)
-        spec.append((label, f"<{_TYPES[kind.upper()]}{size}", (c,)) if c > 1 else (label, f"<{_TYPES[kind.upper()]}{size}"))
+        spec.append(
+            (label, f"<{_TYPES[kind.upper()]}{size}", (c,)) if c > 1 else (label, f"<{_TYPES[kind.upper()]}{size}")
+        )
         columns.append((label, column))
         column += c
         if field in ("x", "y", "z", "rgb", "rgba") and c != 1:
@@ -137,7 +141,7 @@ def _read_ascii(text: bytes, n: int, columns: list[tuple[str, int]], name: str) 
     return {label: rows[:, col] for label, col in columns}
 
 
-def _colours(table, fields: list[str], n: int) -> np.ndarray | None:
+def _colours(table: np.ndarray | dict[str, np.ndarray], fields: list[str], n: int) -> np.ndarray | None:
     """PCL packs colour as 0x00RRGGBB (``rgb``, often typed float) or 0xAARRGGBB (``rgba``)."""
     label = "rgb" if "rgb" in fields else "rgba" if "rgba" in fields else None
     if label is None:

@@ -76,9 +76,15 @@ def import_rgbd(
         raise CaptureError(f"views: expected 1 to {limits.max_views}, got {n_views!r}")
     if not (isinstance(voxel, (int, float)) and math.isfinite(voxel) and voxel > 0):
         raise CaptureError(f"voxel: expected a positive size in metres, got {voxel!r}")
-    if max_depth is not None and not (isinstance(max_depth, (int, float)) and math.isfinite(max_depth) and max_depth > 0):
+    if max_depth is not None and not (
+        isinstance(max_depth, (int, float)) and math.isfinite(max_depth) and max_depth > 0
+    ):
         raise CaptureError(f"max depth: expected a positive distance in metres, got {max_depth!r}")
-    if isinstance(max_frames, bool) or not isinstance(max_frames, int) or not 1 <= max_frames <= limits.max_sensor_origins:
+    if (
+        isinstance(max_frames, bool)
+        or not isinstance(max_frames, int)
+        or not 1 <= max_frames <= limits.max_sensor_origins
+    ):
         raise CaptureError(f"max frames: expected 1 to {limits.max_sensor_origins}, got {max_frames!r}")
     T_wf = world_from_file(up, "m")
     stages = StagedProgress(progress, {"reading": 1.0, "fusing": 20.0, "views": 1.0})

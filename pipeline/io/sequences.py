@@ -125,7 +125,8 @@ def read_depth(path: Path, width: int, height: int) -> np.ndarray:
         raise CaptureError(f"{_rel(path)}: not a readable depth image")
     if image.dtype != np.uint16 or image.ndim != 2:
         raise CaptureError(
-            f"{_rel(path)}: a depth image must be a 16-bit single-channel PNG, got {image.dtype} with shape {image.shape}"
+            f"{_rel(path)}: a depth image must be a 16-bit single-channel PNG, "
+            f"got {image.dtype} with shape {image.shape}"
         )
     if image.shape != (height, width):
         raise CaptureError(f"{_rel(path)}: is {image.shape[1]}x{image.shape[0]}, expected {width}x{height}")
@@ -144,7 +145,8 @@ def read_color(path: Path, width: int, height: int) -> np.ndarray:
         raise CaptureError(f"{_rel(path)}: not a readable colour image")
     if bgr.shape[:2] != (height, width):
         raise CaptureError(
-            f"{_rel(path)}: is {bgr.shape[1]}x{bgr.shape[0]}, but colour must be registered to depth at {width}x{height}"
+            f"{_rel(path)}: is {bgr.shape[1]}x{bgr.shape[0]}, "
+            f"but colour must be registered to depth at {width}x{height}"
         )
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 

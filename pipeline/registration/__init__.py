@@ -22,8 +22,9 @@ from pipeline.registration.config import (
     RegistrationConfig,
     SegmentationConfig,
 )
-from pipeline.registration.pipeline import BodyRegistration, estimate_posture, register_body
 from pipeline.registration.errors import RegistrationError
+from pipeline.registration.icp import ViewICP
+from pipeline.registration.pipeline import BodyRegistration, estimate_posture, register_body
 from pipeline.registration.priors import PriorProvider, ViewPrior
 from pipeline.registration.providers import get_provider, provider_names, register_provider
 from pipeline.registration.result import RegistrationResult, ResultError, load_result
@@ -72,11 +73,16 @@ def register(
         targets=targets,
         point_labels=reg.point_labels,
         orphans=reg.orphans,
-        icp={view: {**r.to_json(), "used": view not in reg.rejected_views} for view, r in reg.icp.items()},
+        icp={view: ViewICP(r, used=view not in reg.rejected_views) for view, r in reg.icp.items()},
         residuals=reg.residuals,
         timings=timings,
         config=config.to_json(),
-        warnings=reg.warnings + ([] if reg.quality is None or reg.quality.ok else [f"low-confidence registration: {r}" for r in reg.quality.reasons]),
+        warnings=reg.warnings
+        + (
+            []
+            if reg.quality is None or reg.quality.ok
+            else [f"low-confidence registration: {r}" for r in reg.quality.reasons]
+        ),
         simulation=capture.is_simulation,
         quality=None if reg.quality is None else reg.quality.to_json(),
     )

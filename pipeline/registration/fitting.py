@@ -516,7 +516,10 @@ def fit(
         first = last = float("nan")
         for it in range(stage.iterations):
             posed = _pose(body, x.params(), bound, rematch=it % settings.correspondence_every == 0)
-            loss = sum(_values(bound, posed).values())
+            values = list(_values(bound, posed).values())
+            loss = values[0]
+            for value in values[1:]:  # in order, as sum() would (and typed as a tensor)
+                loss = loss + value
             optimiser.zero_grad()
             loss.backward()
             x.step(optimiser, mask)

@@ -17,7 +17,9 @@ and the nearest neighbours are recomputed at every iteration until δ settles.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import trimesh
@@ -26,7 +28,6 @@ from scipy.spatial import cKDTree
 from pipeline.body import PART_INDEX
 from pipeline.registration.config import ICPConfig
 from pipeline.registration.priors import ViewPrior
-
 
 #: Fewer matched vertices than this cannot place a prior along its axis.
 MIN_CORRESPONDENCES = 10
@@ -60,7 +61,9 @@ class CloudIndex:
         return CloudIndex(pts, tree, estimate_normals(pts, tree, min(k, len(pts))))
 
 
-def depth_update(c: np.ndarray, e: np.ndarray, w: np.ndarray, lam: float, delta0: float, dmin: float, dmax: float) -> float:
+def depth_update(
+    c: np.ndarray, e: np.ndarray, w: np.ndarray, lam: float, delta0: float, dmin: float, dmax: float
+) -> float:
     """The paper's closed-form δ* = clip(−(Σ w c e − λ δ0) / (Σ w c² + λ), δmin, δmax)."""
     den = float(np.sum(w * c * c) + lam)
     if den <= 0:
@@ -132,6 +135,61 @@ class ICPResult:
             "rms_after_m": finite(self.rms_after),
         }
 
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> ICPResult:
+        """Read :meth:`to_json`'s entry back (a null residual is NaN again).
+
+        Raises:
+            KeyError, TypeError, ValueError: a malformed entry.
+        """
+
+        def measured(x: Any) -> float:
+            return float("nan") if x is None else float(x)
+
+        vertices = d.get("vertices")
+        return cls(
+            delta=float(d["delta_m"]),
+            iterations=int(d["iterations"]),
+            converged=bool(d["converged"]),
+            correspondences=int(d["correspondences"]),
+            rms_before=measured(d["rms_before_m"]),
+            rms_after=measured(d["rms_after_m"]),
+            vertices=None if vertices is None else int(vertices),
+        )
+
+
+@dataclass(frozen=True)
+class ViewICP:
+    """One view's entry of the result's ``icp``: its ICP outcome and whether the registration used the view.
+
+    Why a type of its own: ``used`` is the registration's verdict on the view (its ICP failed, or its
+    body disagreed with the other views', see ``pipeline.registration.pipeline``), not the ICP's.
+
+    Attributes:
+        outcome: What the depth ICP found.
+        used: False when the view was left out of fusion, prior fit and segmentation.
+    """
+
+    outcome: ICPResult
+    used: bool
+
+    def to_json(self) -> dict[str, float | int | bool | None]:
+        """The result.json entry: the ICP's figures and ``used``."""
+        return {**self.outcome.to_json(), "used": self.used}
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> ViewICP:
+        """Read :meth:`to_json`'s entry back.
+
+        Raises:
+            KeyError, TypeError, ValueError: a malformed entry.
+        """
+        if not isinstance(d, Mapping):
+            raise TypeError(f"an icp entry is an object, got {type(d).__name__}")
+        if not isinstance(d.get("used"), bool):
+            raise ValueError(f"an icp entry's 'used' is true or false, got {d.get('used')!r}")
+        return cls(ICPResult.from_json(d), d["used"])
+
 
 def visible_vertices(prior: ViewPrior) -> np.ndarray:
     """Indices of the prior's vertices facing its camera (the only ones the depth camera can see)."""
@@ -140,15 +198,13 @@ def visible_vertices(prior: ViewPrior) -> np.ndarray:
     return np.flatnonzero(np.einsum("ij,ij->i", normals, to_cam) > 0.1 * np.linalg.norm(to_cam, axis=1))
 
 
-def depth_icp(
-    vertices: np.ndarray, axis: np.ndarray, cloud: CloudIndex, config: ICPConfig
-) -> ICPResult:
+def depth_icp(vertices: np.ndarray, axis: np.ndarray, cloud: CloudIndex, config: ICPConfig) -> ICPResult:
     """Depth-constrained ICP of mesh vertices (V,3) in W along the unit ``axis`` against ``cloud``."""
     d = np.asarray(axis, np.float64)
     delta = float(np.clip(config.delta_prior, config.delta_min, config.delta_max))
     rms_before = None
     converged, it, n_corr, rms = False, 0, 0, float("nan")
-    for it in range(1, config.max_iterations + 1):
+    for it in range(1, config.max_iterations + 1):  # noqa: B007 - `it` is reported after the loop
         moved = vertices + delta * d
         dist, idx = cloud.tree.query(moved, distance_upper_bound=config.max_correspondence)
         ok = np.isfinite(dist)

@@ -20,8 +20,10 @@ from scipy.spatial import cKDTree
 
 from pipeline.body import JOINT_NAMES, BodyModel, BodyParams, PosedBody, load_body_model
 from pipeline.capture import Capture
+from pipeline.postures import classify_posture
 from pipeline.progress import ProgressCallback, StagedProgress
 from pipeline.registration.config import RegistrationConfig
+from pipeline.registration.errors import RegistrationError
 from pipeline.registration.fitting import (
     EVERYTHING,
     GLOBAL,
@@ -39,12 +41,10 @@ from pipeline.registration.fitting import (
 )
 from pipeline.registration.fusion import fuse_joints
 from pipeline.registration.icp import CloudIndex, ICPResult, register_priors
+from pipeline.registration.pointcloud_prior import PointCloudPriors
 from pipeline.registration.prior_fit import PriorFit, fit_priors
-from pipeline.postures import classify_posture
-from pipeline.registration.errors import RegistrationError
 from pipeline.registration.priors import ViewPrior
 from pipeline.registration.providers import get_provider
-from pipeline.registration.pointcloud_prior import PointCloudPriors
 from pipeline.registration.quality import Quality, assess_quality
 from pipeline.registration.scene_analysis import Plane, Support, analyse_support, support_mask
 from pipeline.registration.segmentation import UNLABELLED, Segmentation, find_orphans, near_priors, segment_points
@@ -107,9 +107,9 @@ class _Timer:
             self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - t
 
 
-def estimate_posture(body: PosedBody, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> str:
-    """The posture (one of :data:`pipeline.postures.POSTURES`) a fitted body shows, relative to ``up``."""
-    return classify_posture(dict(zip(JOINT_NAMES, body.joints)), up)
+def estimate_posture(body: PosedBody, up: np.ndarray | None = None) -> str:
+    """The posture (one of :data:`pipeline.postures.POSTURES`) a fitted body shows, relative to ``up`` (default +z)."""
+    return classify_posture(dict(zip(JOINT_NAMES, body.joints)), np.array([0.0, 0.0, 1.0]) if up is None else up)
 
 
 def _resting_plane(support: Support, priors: list[ViewPrior]) -> Plane | None:
@@ -143,7 +143,8 @@ def _check_cloud(capture: Capture, priors: list[ViewPrior], margin: float, patie
         n_off_bed = int(patient.sum())
         if n_off_bed < max(50, 0.01 * len(pts)):  # a few stray points: clutter, not a patient
             raise RegistrationError(
-                f"only {n_off_bed} of {len(pts)} points lie above the bed plane: the point cloud shows no patient on the bed"
+                f"only {n_off_bed} of {len(pts)} points lie above the bed plane: "
+                "the point cloud shows no patient on the bed"
             )
         if near.sum() >= 0.2 * n_off_bed:  # most of what is off the bed is on the patient: there is just too little
             why = "the point cloud is too sparse on the patient (accumulate more depth frames)"
@@ -205,7 +206,9 @@ def register_body(
                     # The resting plane and what lies below it are support; other planes only where they are.
                     patient &= ~support_mask(pts, plane) if plane is bed else np.abs(plane.height(pts)) >= 0.012
             if support.kind == "none":
-                warnings.append("no support plane (bed or floor) found: the patient is not separated from what they rest on")
+                warnings.append(
+                    "no support plane (bed or floor) found: the patient is not separated from what they rest on"
+                )
         with timer("icp"):
             near = _check_cloud(capture, priors, config.icp.max_correspondence + 0.1, patient)
             if capture.views and any(p.view is not None for p in priors):
@@ -230,7 +233,9 @@ def register_body(
     if config.mode == "full":
         n_patient = int(np.sum(labels >= 0))
         if n_patient < MIN_POINTS:
-            raise RegistrationError(f"only {n_patient} points could be attributed to the patient; at least {MIN_POINTS} are needed")
+            raise RegistrationError(
+                f"only {n_patient} points could be attributed to the patient; at least {MIN_POINTS} are needed"
+            )
         steps("fitting")
         with timer("fitting"):
             params, log, labels, orphans = _fit_cloud(
@@ -278,7 +283,8 @@ def _drop_unplaced_views(
     """
     joints = np.stack([p.joints for p in priors])  # (P,J,3)
     deviation = np.linalg.norm(joints - np.median(joints, axis=0), axis=2).mean(axis=1) if len(priors) >= 3 else None
-    keep, reasons = [], {}
+    keep: list[ViewPrior] = []
+    reasons: dict[str, str] = {}
     for i, p in enumerate(priors):
         result = icp.get(p.view) if p.view is not None else None
         why = None if result is None else result.failure(config.icp)
@@ -287,7 +293,7 @@ def _drop_unplaced_views(
         if why is None:
             keep.append(p)
         else:
-            reasons[p.view] = why
+            reasons[str(p.view)] = why
     if not keep:
         raise RegistrationError(
             "the depth ICP could place none of the priors on the point cloud "
@@ -311,8 +317,9 @@ def _fit_cloud(
 ) -> tuple[BodyParams, FitLog, np.ndarray, np.ndarray]:
     """Fit the body to the segmented point cloud (L_bparts) and the orphans (L_orphans).
 
-    Returns the parameters, the log, the final labels and orphans. With ``fit.resegment`` the points are labelled again from the body fitted after the torso
-    stage — it lies closer to the cloud than any prior — before the last stage.
+    Returns the parameters, the log, the final labels and orphans. With ``fit.resegment`` the points are
+    labelled again from the body fitted after the torso stage — it lies closer to the cloud than any
+    prior — before the last stage.
     """
     fc = config.fit
     stages = [
@@ -328,10 +335,14 @@ def _fit_cloud(
     for i, schedule in enumerate(rounds):
         if i > 0:
             current = body.posed(params)
-            prior = ViewPrior(None, current.vertices, current.faces, current.part_labels, current.joints, None, None, "fit")
+            prior = ViewPrior(
+                None, current.vertices, current.faces, current.part_labels, current.joints, None, None, "fit"
+            )
             labels = segment_points(pts, [prior], config.segmentation, eligible).labels
         keep_all = np.flatnonzero(labels >= 0)
-        orphans = find_orphans(reference.vertices, reference.part_labels, pts[keep_all], labels[keep_all], config.segmentation.claim_radius)
+        orphans = find_orphans(
+            reference.vertices, reference.part_labels, pts[keep_all], labels[keep_all], config.segmentation.claim_radius
+        )
         keep = keep_all if len(keep_all) <= fc.max_points else rng.choice(keep_all, fc.max_points, replace=False)
         terms: list[TermSpec] = [SurfaceTerm("bparts", pts[keep], labels[keep], fc.w_bparts)]
         if len(orphans):
@@ -341,9 +352,11 @@ def _fit_cloud(
         if bed is not None:
             terms.append(BedSupport(bed.normal, bed.offset - fc.support_depth[0], sum(fc.support_depth), fc.w_support))
         n = sum(s.iterations for s in schedule)
-        params, round_log = fit(
-            body, params, terms, schedule, settings, lambda f, done=done, n=n: progress((done + f * n) / total)
-        )
+
+        def round_progress(f: float, done: int = done, n: int = n) -> None:
+            progress((done + f * n) / total)
+
+        params, round_log = fit(body, params, terms, schedule, settings, round_progress)
         done += n
         log.stages.update(round_log.stages)
         log.terms = round_log.terms
@@ -356,7 +369,12 @@ def _residuals(posed: PosedBody, pts: np.ndarray, labels: np.ndarray) -> dict[st
     if not lab.any():
         return {}
     d, _ = cKDTree(posed.vertices).query(pts[lab])
-    return {"points": int(lab.sum()), "mean": float(d.mean()), "median": float(np.median(d)), "p95": float(np.percentile(d, 95))}
+    return {
+        "points": int(lab.sum()),
+        "mean": float(d.mean()),
+        "median": float(np.median(d)),
+        "p95": float(np.percentile(d, 95)),
+    }
 
 
 __all__ = ["BodyRegistration", "estimate_posture", "register_body"]

@@ -41,7 +41,11 @@ class PointCloudPriors:
         )
         params = self.search.best.params
         posed: PosedBody = self.body.posed(params)
-        return [ViewPrior(None, posed.vertices, posed.faces, posed.part_labels, posed.joints, None, None, SOURCE, params=params)]
+        return [
+            ViewPrior(
+                None, posed.vertices, posed.faces, posed.part_labels, posed.joints, None, None, SOURCE, params=params
+            )
+        ]
 
 
 __all__ = ["PointCloudPriors", "SOURCE"]

@@ -23,6 +23,7 @@ from pipeline.body import BodyModel, BodyParams, PosedBody
 from pipeline.body.ik import LIMB_SEGMENTS, limb_pose
 from pipeline.body.parts import JOINT_INDEX
 from pipeline.registration.config import PriorFitConfig
+from pipeline.registration.errors import RegistrationError
 from pipeline.registration.fitting import (
     EVERYTHING,
     GLOBAL,
@@ -33,10 +34,10 @@ from pipeline.registration.fitting import (
     ShapePenalty,
     Stage,
     SurfaceTerm,
+    TermSpec,
     fit,
 )
 from pipeline.registration.fusion import FusedJoints
-from pipeline.registration.errors import RegistrationError
 from pipeline.registration.priors import ViewPrior
 from pipeline.registration.segmentation import stack_priors
 
@@ -70,7 +71,10 @@ def align_centroids(body: BodyModel, params: BodyParams, targets: dict[int, np.n
     R, _ = Rotation.align_vectors(a - ca, b - cb)
     Rm = R.as_matrix()
     t = ca - Rm @ cb
-    return local.with_transform(torch.as_tensor(Rm, dtype=local.global_orient.dtype)[None], torch.as_tensor(t, dtype=local.translation.dtype)[None])
+    return local.with_transform(
+        torch.as_tensor(Rm, dtype=local.global_orient.dtype)[None],
+        torch.as_tensor(t, dtype=local.translation.dtype)[None],
+    )
 
 
 def initial_params(body: BodyModel, priors: list[ViewPrior], joints: FusedJoints) -> BodyParams:
@@ -113,8 +117,11 @@ def fit_priors(
         labs.append(p.part_labels[take])
     term = SurfaceTerm("prior", np.concatenate(pts), np.concatenate(labs), 1.0)
     init = initial_params(body, priors, joints)
-    stages = [Stage("global", config.iterations[0], config.learning_rates[0], GLOBAL), Stage("all", config.iterations[1], config.learning_rates[1], EVERYTHING)]
-    terms = [
+    stages = [
+        Stage("global", config.iterations[0], config.learning_rates[0], GLOBAL),
+        Stage("all", config.iterations[1], config.learning_rates[1], EVERYTHING),
+    ]
+    terms: list[TermSpec] = [
         term,
         PosePrior(config.w_pose_prior),
         ShapePenalty(config.w_shape),

@@ -151,11 +151,14 @@ def assess_quality(
     explained = float(np.mean(d_scan < 0.03))
     if visible_mm > t.max_visible_distance_mm:
         reasons.append(
-            f"the body's visible surface lies {visible_mm:.0f} mm (median) from the scan (limit {t.max_visible_distance_mm:.0f} mm): "
+            f"the body's visible surface lies {visible_mm:.0f} mm (median) from the scan "
+            f"(limit {t.max_visible_distance_mm:.0f} mm): "
             "wrong posture or facing?"
         )
     if scan_mm > t.max_scan_distance_mm:
-        reasons.append(f"the patient's points lie {scan_mm:.0f} mm (median) from the body (limit {t.max_scan_distance_mm:.0f} mm)")
+        reasons.append(
+            f"the patient's points lie {scan_mm:.0f} mm (median) from the body (limit {t.max_scan_distance_mm:.0f} mm)"
+        )
     if terms.free_space > t.max_free_space_violation:
         reasons.append(
             f"{100 * terms.free_space:.0f}% of the observed points in the body's outline lie behind its surface "
@@ -163,12 +166,17 @@ def assess_quality(
         )
     if explained < t.min_explained_fraction:
         reasons.append(
-            f"the body explains only {100 * explained:.0f}% of the object it was fitted to (limit {100 * t.min_explained_fraction:.0f}%): "
+            f"the body explains only {100 * explained:.0f}% of the object it was fitted to "
+            f"(limit {100 * t.min_explained_fraction:.0f}%): "
             "fitted onto furniture or onto part of a person?"
         )
 
     lab = labels[labels >= 0]
-    covered = [name for name, parts in COARSE_PARTS.items() if np.isin(lab, [PART_INDEX[p] for p in parts]).sum() >= t.min_points_per_part]
+    covered = [
+        name
+        for name, parts in COARSE_PARTS.items()
+        if np.isin(lab, [PART_INDEX[p] for p in parts]).sum() >= t.min_points_per_part
+    ]
     coverage = len(covered) / len(COARSE_PARTS)
     if "torso" not in covered or coverage < t.min_part_coverage:
         missing = [n.replace("_", " ") for n in COARSE_PARTS if n not in covered]
@@ -185,7 +193,8 @@ def assess_quality(
     margin = None if search is None else 1000 * search.margin
     if margin is not None and margin < t.min_posture_margin_mm:
         reasons.append(
-            f"the prior-free start could not tell the facing apart: a start facing another way scored within {margin:.1f} mm "
+            "the prior-free start could not tell the facing apart: "
+            f"a start facing another way scored within {margin:.1f} mm "
             f"(limit {t.min_posture_margin_mm:.0f} mm)"
         )
     return Quality(
@@ -207,7 +216,7 @@ def assess_quality(
 
 
 def _sides_agree(body: PosedBody, pts: np.ndarray, labels: np.ndarray, minimum: float) -> bool:
-    """Whether the points labelled as left limbs lie on the body's left of its sagittal plane, and right on the right."""
+    """Whether the points labelled as left limbs lie left of the body's sagittal plane, and right ones right."""
     left_axis = body.joint("left_hip") - body.joint("right_hip")
     left_axis /= np.linalg.norm(left_axis)
     centre = body.joint("pelvis")
@@ -242,10 +251,17 @@ def _support_plausible(body: PosedBody, support: Support, posture: str, max_gap:
         return True, ""
     h = resting.height(body.vertices)
     if np.mean(h < -0.05) > 0.05:
-        return False, f"the body sinks {-100 * float(np.min(h)):.0f} cm into the {_support_kind(support, posture)} it rests on"
+        return (
+            False,
+            f"the body sinks {-100 * float(np.min(h)):.0f} cm into the {_support_kind(support, posture)} it rests on",
+        )
     if posture != "seated" and abs(float(np.min(h))) > max_gap:
         what = "bed or floor" if lying else "floor"
-        return False, f"a {posture.replace('_', ' ')} body should rest on the {what}, but its lowest point is {100 * abs(float(np.min(h))):.0f} cm from it"
+        return (
+            False,
+            f"a {posture.replace('_', ' ')} body should rest on the {what}, "
+            f"but its lowest point is {100 * abs(float(np.min(h))):.0f} cm from it",
+        )
     return True, ""
 
 

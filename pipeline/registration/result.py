@@ -14,7 +14,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import trimesh
@@ -25,6 +25,7 @@ from pipeline.body import JOINT_NAMES, PART_NAMES, BodyParams, PosedBody
 from pipeline.errors import PipgError
 from pipeline.guidance import ProbeTarget, targets_from_json, targets_to_json
 from pipeline.jsonsafe import json_safe
+from pipeline.registration.icp import ViewICP
 from pipeline.spec import RESULT_FILES
 
 FORMAT_NAME = "pipg-registration"
@@ -49,7 +50,7 @@ class RegistrationResult:
         targets: One proposed probe pose per offered scan plane.
         point_labels: (N,) body part per capture point (-1 unlabelled).
         orphans: Fused-prior vertex ids no point claimed.
-        icp: Per view: the depth offset δ (m) and convergence figures.
+        icp: Per view: the depth offset δ (m), convergence figures, and whether the view was used.
         residuals: Distance statistics of the labelled points to the fitted surface (m).
         timings: Seconds per stage.
         config: The RegistrationConfig, as JSON.
@@ -67,7 +68,7 @@ class RegistrationResult:
     targets: tuple[ProbeTarget, ...]
     point_labels: np.ndarray
     orphans: np.ndarray
-    icp: dict[str, dict[str, Any]]
+    icp: dict[str, ViewICP]
     residuals: dict[str, float]
     timings: dict[str, float]
     config: dict[str, Any]
@@ -99,7 +100,7 @@ class RegistrationResult:
             "posture": self.posture,
             "timings_s": self.timings,
             "total_s": self.total_seconds,
-            "icp": self.icp,
+            "icp": {view: entry.to_json() for view, entry in self.icp.items()},
             "residuals_m": self.residuals,
             "orphans": int(len(self.orphans)),
             "labelled_points": int(np.sum(self.point_labels >= 0)),
@@ -145,12 +146,14 @@ class RegistrationResult:
             summary = json.loads((root / "result.json").read_text())
             if summary.get("format") != FORMAT_NAME:
                 raise ResultError(f"{root / 'result.json'}: not a {FORMAT_NAME} file")
-            mesh = trimesh.load(root / "mesh.ply", process=False, force="mesh")
+            # force="mesh" makes it a Trimesh; trimesh annotates load() as returning any Geometry.
+            mesh = cast(trimesh.Trimesh, trimesh.load(root / "mesh.ply", process=False, force="mesh"))
             with np.load(root / "labels.npz") as z:
                 labels = {k: z[k] for k in z.files}
             skeleton = ThoracicSkeleton.from_json(json.loads((root / "skeleton.json").read_text()))
             targets = targets_from_json(json.loads((root / "targets.json").read_text()))
             joints = np.array([summary["joints"][n] for n in JOINT_NAMES], dtype=np.float64)
+            icp = {str(view): ViewICP.from_json(entry) for view, entry in summary.get("icp", {}).items()}
         except ResultError:
             raise
         except (OSError, ValueError, KeyError, TypeError) as e:
@@ -172,7 +175,7 @@ class RegistrationResult:
             targets=targets,
             point_labels=labels["point_labels"].astype(np.int64),
             orphans=labels["orphans"].astype(np.int64),
-            icp=summary.get("icp", {}),
+            icp=icp,
             residuals=summary.get("residuals_m", {}),
             timings=summary.get("timings_s", {}),
             config=summary.get("config", {}),

@@ -71,7 +71,9 @@ def _camera(origin: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, float]:
     return np.stack([x, np.cross(forward, x), forward]), dist / PIXEL
 
 
-def _project(points: np.ndarray, origin: np.ndarray, R: np.ndarray, f: float, half: int) -> tuple[np.ndarray, np.ndarray]:
+def _project(
+    points: np.ndarray, origin: np.ndarray, R: np.ndarray, f: float, half: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Pixel (row, col) and depth of points; rows outside the image or behind the camera get −1."""
     c = (points - origin) @ R.T
     z = c[:, 2]
@@ -127,7 +129,8 @@ def visibility_terms(
     size = 0
     for k, origin in enumerate(origins):
         R, f = _camera(origin, centre)
-        half = int(np.ceil(f * 1.6 / max(np.linalg.norm(centre - origin), 0.3))) + 2  # covers ±1.6 m around the body
+        # The image covers ±1.6 m around the body.
+        half = int(np.ceil(f * 1.6 / max(float(np.linalg.norm(centre - origin)), 0.3))) + 2
         size = 2 * half
         vpix, vdepth = _project(vertices, origin, R, f, half)
         buf = _depth_buffer(vpix, vdepth, size)
@@ -163,7 +166,9 @@ def visibility_terms(
     )
 
 
-def solid_mask(points: np.ndarray, origins: np.ndarray | None, normals: np.ndarray | None = None, tree: cKDTree | None = None) -> np.ndarray:
+def solid_mask(
+    points: np.ndarray, origins: np.ndarray | None, normals: np.ndarray | None = None, tree: cKDTree | None = None
+) -> np.ndarray:
     """(N,) bool: points on surfaces, not a depth camera's flying pixels or stray samples.
 
     A time-of-flight or structured-light sensor smears depth edges into streaks of points along
@@ -181,7 +186,9 @@ def solid_mask(points: np.ndarray, origins: np.ndarray | None, normals: np.ndarr
     return solid
 
 
-def surface_distance(mesh: trimesh.Trimesh, points: np.ndarray, exact_within: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+def surface_distance(
+    mesh: trimesh.Trimesh, points: np.ndarray, exact_within: float = 0.05
+) -> tuple[np.ndarray, np.ndarray]:
     """(N,) distance from each point to the mesh surface and (N,) the index of a nearest triangle.
 
     Exact (trimesh's closest point) for points within ``exact_within`` of a vertex; farther points
@@ -198,4 +205,12 @@ def surface_distance(mesh: trimesh.Trimesh, points: np.ndarray, exact_within: fl
     return d, tri
 
 
-__all__ = ["FREE_SPACE_MARGIN", "PIXEL", "TRUNCATE", "VisibilityTerms", "solid_mask", "surface_distance", "visibility_terms"]
+__all__ = [
+    "FREE_SPACE_MARGIN",
+    "PIXEL",
+    "TRUNCATE",
+    "VisibilityTerms",
+    "solid_mask",
+    "surface_distance",
+    "visibility_terms",
+]

@@ -20,9 +20,9 @@ import numpy as np
 
 from pipeline.anatomy import ThoracicSkeleton, fit_thoracic_skeleton
 from pipeline.body import JOINT_NAMES
-from pipeline.guidance import ProbeTarget, place_probes, targets_to_json
-from pipeline.capture import CameraView, Capture, PointCloud, save_capture
+from pipeline.capture import CameraView, Capture, PointCloud, PriorMesh, save_capture
 from pipeline.errors import PipgError
+from pipeline.guidance import ProbeTarget, place_probes, targets_to_json
 from pipeline.postures import SUPPORTS, support_frame
 from pipeline.progress import ProgressCallback, StagedProgress
 from pipeline.synthetic.depth_sensor import (
@@ -163,6 +163,11 @@ class SyntheticCase:
         magic, fmt, rest = ply.getvalue().split(b"\n", 2)
         mesh_ply = b"\n".join([magic, fmt, f"comment {SIMULATION_NOTICE}".encode(), rest])
         arrays = io.BytesIO()
+        objects: dict[str, np.ndarray] = (
+            {}
+            if self.point_objects is None
+            else {"point_objects": self.point_objects.astype(np.int16), "object_names": np.array(OBJECT_NAMES)}
+        )
         np.savez_compressed(
             arrays,
             vertices=body.vertices.astype(np.float32),
@@ -171,11 +176,8 @@ class SyntheticCase:
             joints=body.joints.astype(np.float32),
             joint_names=np.array(JOINT_NAMES),
             point_labels=self.point_labels,
-            **(
-                {}
-                if self.point_objects is None
-                else {"point_objects": self.point_objects.astype(np.int16), "object_names": np.array(OBJECT_NAMES)}
-            ),
+            # numpy's stub: mypy assumes an unpacked dict may fill `allow_pickle: bool` (numpy >= 2.1) as well.
+            **objects,  # type: ignore[arg-type]
         )
         skeleton, targets = self.ground_truth_guidance()
         return {
@@ -254,7 +256,8 @@ def synthesize(config: SynthConfig = SynthConfig(), progress: ProgressCallback |
     cloud = accumulate(frames, sensor, rng)
 
     steps("priors")
-    priors, bias = (), np.zeros(0)
+    priors: tuple[PriorMesh, ...] = ()
+    bias = np.zeros(0)
     if config.with_priors:
         sim = simulate_priors(scene.body_params, [v.id for v in views], poses, config.hmr, rng)
         priors, bias = sim.priors, sim.depth_bias
@@ -274,6 +277,7 @@ def synthesize(config: SynthConfig = SynthConfig(), progress: ProgressCallback |
         },
     )
     steps.done()
+    assert scene.face_object is not None  # build_scene labels every face
     return SyntheticCase(
         capture=capture,
         config=config,
@@ -293,7 +297,9 @@ def _pointcloud(points: np.ndarray, colors: np.ndarray, origins: np.ndarray, ind
     """The capture's point cloud, with the sensor origins where the capture format has them."""
     names = {f.name for f in fields(PointCloud)}
     if {"sensor_origins", "sensor_index"} <= names:
-        return PointCloud(points, colors=colors, sensor_origins=origins.astype(np.float32), sensor_index=index.astype(np.int32))
+        return PointCloud(
+            points, colors=colors, sensor_origins=origins.astype(np.float32), sensor_index=index.astype(np.int32)
+        )
     return PointCloud(points, colors=colors)
 
 

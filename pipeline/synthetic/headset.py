@@ -106,7 +106,9 @@ def view_direction(R_world_body: np.ndarray, on_bed: bool, side: str = "front") 
     d = np.array([anterior[0], anterior[1], 0.0])
     if np.linalg.norm(d) < 0.5:  # the chest faces up or down (supine, prone)
         d = np.array([right[0], right[1], 0.0])
-    elif on_bed and abs(anterior[1]) < 0.5:  # the chest faces along the bed (semi-recumbent): beside it, toward the feet
+    elif (
+        on_bed and abs(anterior[1]) < 0.5
+    ):  # the chest faces along the bed (semi-recumbent): beside it, toward the feet
         r = normalize(np.array([right[0], right[1], 0.0]))
         d = math.cos(math.radians(30.0)) * r + math.sin(math.radians(30.0)) * normalize(d)
     return d if side == "front" else -d
@@ -145,23 +147,31 @@ def capture_poses(
     poses = []
     for a in angles + rng.normal(0, math.radians(3), config.n_views):
         r = rng.uniform(*config.radius)
-        eye = np.array([torso_center[0] + r * math.cos(a), torso_center[1] + r * math.sin(a), rng.uniform(*config.eye_height)])
+        eye = np.array(
+            [torso_center[0] + r * math.cos(a), torso_center[1] + r * math.sin(a), rng.uniform(*config.eye_height)]
+        )
         T = look_at(eye, torso_center + rng.normal(0, config.look_jitter, 3))
         roll = Rotation.from_rotvec([0, 0, math.radians(rng.normal(0, config.roll_deg))]).as_matrix()
         poses.append(make_transform(T[:3, :3] @ roll, eye))
     return poses
 
 
-def tripod_pose(torso_center: np.ndarray, direction: np.ndarray, config: TrajectoryConfig, rng: np.random.Generator) -> np.ndarray:
+def tripod_pose(
+    torso_center: np.ndarray, direction: np.ndarray, config: TrajectoryConfig, rng: np.random.Generator
+) -> np.ndarray:
     """``T_world_camera`` of a camera on a tripod 2–3 m away on the ``direction`` side, aimed at the torso."""
     side = normalize(np.array([direction[0], direction[1], 0.0]))
     a = math.atan2(side[1], side[0]) + math.radians(rng.uniform(-config.tripod_azimuth_deg, config.tripod_azimuth_deg))
     r = rng.uniform(*config.tripod_distance)
-    eye = np.array([torso_center[0] + r * math.cos(a), torso_center[1] + r * math.sin(a), rng.uniform(*config.tripod_height)])
+    eye = np.array(
+        [torso_center[0] + r * math.cos(a), torso_center[1] + r * math.sin(a), rng.uniform(*config.tripod_height)]
+    )
     return look_at(eye, torso_center + rng.normal(0, config.look_jitter, 3))
 
 
 def calibration_error(config: TrajectoryConfig, rng: np.random.Generator) -> np.ndarray:
     """(4,4) a fixed extrinsic calibration error of a tripod camera (what it reports = error @ true)."""
     t_sd, r_sd = config.tripod_calibration
-    return make_transform(Rotation.from_rotvec(rng.normal(0, math.radians(r_sd), 3)).as_matrix(), rng.normal(0, t_sd, 3))
+    return make_transform(
+        Rotation.from_rotvec(rng.normal(0, math.radians(r_sd), 3)).as_matrix(), rng.normal(0, t_sd, 3)
+    )

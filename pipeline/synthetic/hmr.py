@@ -74,10 +74,14 @@ def simulate_priors(
     """
     body = shared_anny()
     base = gt_params.detach()
-    shape = base.shape[:, : len(body.shape_names)] + torch.as_tensor(rng.normal(0, config.shape_sd, len(body.shape_names)), dtype=base.shape.dtype)
+    shape = base.shape[:, : len(body.shape_names)] + torch.as_tensor(
+        rng.normal(0, config.shape_sd, len(body.shape_names)), dtype=base.shape.dtype
+    )
     lo, hi = body.shape_bounds
     shape = torch.maximum(torch.minimum(shape, hi), lo)
-    pose_sd = np.array([math.radians(config.axial_pose_sd_deg if n in _AXIAL else config.pose_sd_deg) for n in POSE_INDEX])
+    pose_sd = np.array(
+        [math.radians(config.axial_pose_sd_deg if n in _AXIAL else config.pose_sd_deg) for n in POSE_INDEX]
+    )
     R_gt = Rotation.from_rotvec(base.global_orient[0].double().numpy())
     pelvis = base.translation[0].double().numpy()
 
@@ -93,7 +97,8 @@ def simulate_priors(
                 dtype=body.dtype,
             ),
             translation=torch.as_tensor((pelvis + lateral + bias * d)[None], dtype=body.dtype),
-            pose=base.pose.to(body.dtype) + torch.as_tensor(rng.normal(size=(1, len(pose_sd), 3)) * pose_sd[None, :, None], dtype=body.dtype),
+            pose=base.pose.to(body.dtype)
+            + torch.as_tensor(rng.normal(size=(1, len(pose_sd), 3)) * pose_sd[None, :, None], dtype=body.dtype),
             shape=shape.to(body.dtype),
             local_shape=torch.zeros(1, 0, dtype=body.dtype),
         )

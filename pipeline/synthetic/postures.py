@@ -60,7 +60,9 @@ class PostureSpec:
         return self.R_support_body
 
 
-def _mirror(spec: dict[str, tuple[float, float, float]], rotvecs: bool = False) -> dict[str, tuple[float, float, float]]:
+def _mirror(
+    spec: dict[str, tuple[float, float, float]], rotvecs: bool = False
+) -> dict[str, tuple[float, float, float]]:
     """Swap left and right (x -> -x); axis-angles are pseudovectors, so their y and z flip instead."""
     out = {}
     for k, (x, y, z) in spec.items():
@@ -104,7 +106,9 @@ _PRONE_AXIAL = {"neck": (-0.05, 0.0, -0.5), "head": (0.0, 0.0, -0.35)}
 _UPRIGHT_AXIAL = {"neck": (0.08, 0.0, 0.0), "head": (0.04, 0.0, 0.0)}
 
 POSTURE_SPECS: dict[str, PostureSpec] = {
-    "supine": PostureSpec("supine", FAMILIES["supine"].R_support_body, _SUPINE_SEGMENTS, _AXIAL, roll_range=(-0.05, 0.05)),
+    "supine": PostureSpec(
+        "supine", FAMILIES["supine"].R_support_body, _SUPINE_SEGMENTS, _AXIAL, roll_range=(-0.05, 0.05)
+    ),
     "left_lateral": PostureSpec(
         "left_lateral",
         FAMILIES["left_lateral"].R_support_body,
@@ -120,7 +124,11 @@ POSTURE_SPECS: dict[str, PostureSpec] = {
         roll_range=(-0.1, 0.3),
     ),
     "prone": PostureSpec(
-        "prone", FAMILIES["prone"].R_support_body, dict(FAMILIES["prone"].segments), _PRONE_AXIAL, roll_range=(-0.05, 0.05)
+        "prone",
+        FAMILIES["prone"].R_support_body,
+        dict(FAMILIES["prone"].segments),
+        _PRONE_AXIAL,
+        roll_range=(-0.05, 0.05),
     ),
     "semi_recumbent": PostureSpec(
         "semi_recumbent",
@@ -130,7 +138,13 @@ POSTURE_SPECS: dict[str, PostureSpec] = {
         roll_range=(-0.04, 0.04),
     ),
     "seated": PostureSpec(
-        "seated", FAMILIES["seated"].R_support_body, dict(FAMILIES["seated"].segments), _UPRIGHT_AXIAL, (-0.1, 0.1), "up", "chair"
+        "seated",
+        FAMILIES["seated"].R_support_body,
+        dict(FAMILIES["seated"].segments),
+        _UPRIGHT_AXIAL,
+        (-0.1, 0.1),
+        "up",
+        "chair",
     ),
     "standing": PostureSpec(
         "standing",
@@ -162,10 +176,10 @@ def posture_spec(posture: str, incline_deg: float | None = None) -> PostureSpec:
         raise PipgError(f"a semi-recumbent trunk must be raised 5 to 85 degrees, got {incline_deg!r}")
     R = _incline(spec.R_support_body, incline_deg)
     to_new = R.T @ spec.R_support_body  # B at 45° -> B at the new angle
-    segments = {
-        j: tuple(float(x) for x in (to_new @ np.asarray(d, float) if j.endswith(("hip", "knee")) else np.asarray(d, float)))
-        for j, d in spec.segments.items()
-    }
+    segments: dict[str, tuple[float, float, float]] = {}
+    for j, d in spec.segments.items():
+        x, y, z = to_new @ np.asarray(d, float) if j.endswith(("hip", "knee")) else np.asarray(d, float)
+        segments[j] = (float(x), float(y), float(z))
     return PostureSpec(spec.name, R, segments, spec.rotations, spec.roll_range, spec.roll_axis, spec.support)
 
 

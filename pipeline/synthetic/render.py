@@ -58,7 +58,9 @@ def cast(scene: Scene, K: np.ndarray, T_world_camera: np.ndarray, width: int, he
     dirs, cos_axis = pixel_rays(K, T_world_camera, width, height)
     flat = dirs.reshape(-1, 3)
     origins = np.broadcast_to(T_world_camera[:3, 3], flat.shape)
-    face_ids, ray_ids, locations = scene.mesh.ray.intersects_id(origins, flat, multiple_hits=False, return_locations=True)
+    face_ids, ray_ids, locations = scene.mesh.ray.intersects_id(
+        origins, flat, multiple_hits=False, return_locations=True
+    )
     n = width * height
     face = np.full(n, -1)
     points = np.full((n, 3), np.nan)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -38,7 +39,9 @@ from pipeline.synthetic.postures import TRUNK_ELEVATION_RANGE_DEG, posture_param
 from pipeline.synthetic.subjects import Subject, sample_subject, synthetic_body
 
 # Material ids of the scene's faces.
-SKIN, SHORTS, HAIR, SHEET, PILLOW, FRAME, FLOOR, BLANKET, WOOD, METAL, SCREEN, UPHOLSTERY, SCRUBS, OTHER_SKIN = range(14)
+SKIN, SHORTS, HAIR, SHEET, PILLOW, FRAME, FLOOR, BLANKET, WOOD, METAL, SCREEN, UPHOLSTERY, SCRUBS, OTHER_SKIN = range(
+    14
+)
 MATERIAL_NAMES = (
     "skin",
     "shorts",
@@ -133,7 +136,9 @@ class SceneConfig:
             raise PipgError(f"unknown clutter {', '.join(map(repr, unknown))}; choose from {', '.join(CLUTTER_ITEMS)}")
         lo, hi = self.trunk_elevation_deg
         if not (10.0 <= lo <= hi <= 75.0):
-            raise PipgError(f"trunk elevations must satisfy 10 <= low <= high <= 75 degrees, got {self.trunk_elevation_deg}")
+            raise PipgError(
+                f"trunk elevations must satisfy 10 <= low <= high <= 75 degrees, got {self.trunk_elevation_deg}"
+            )
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -210,7 +215,17 @@ class Scene:
 
     def submesh(self, faces: np.ndarray) -> trimesh.Trimesh:
         """The scene's faces selected by the (F,) boolean ``faces`` as one mesh."""
-        return self.mesh.submesh([np.flatnonzero(faces)], append=True)
+        return _submesh(self.mesh, np.flatnonzero(faces))
+
+
+def _concatenate(meshes: list[trimesh.Trimesh]) -> trimesh.Trimesh:
+    """``trimesh.util.concatenate``, typed: of Trimeshes it returns a Trimesh (its stub says Geometry)."""
+    return cast(trimesh.Trimesh, trimesh.util.concatenate(meshes))
+
+
+def _submesh(mesh: trimesh.Trimesh, faces: np.ndarray) -> trimesh.Trimesh:
+    """The faces ``faces`` (indices or a boolean mask) of ``mesh`` as one mesh (``append=True``: never a list)."""
+    return cast(trimesh.Trimesh, mesh.submesh([faces], append=True))
 
 
 def _grid_mesh(xs: np.ndarray, ys: np.ndarray, top: np.ndarray, bottom: float) -> trimesh.Trimesh:
@@ -268,12 +283,17 @@ def _topside(mesh: trimesh.Trimesh, xs: np.ndarray, ys: np.ndarray, above: float
 
 
 def _clothing(rest: PosedBody) -> np.ndarray:
-    """Material per body face (by its rest-pose centroid): shorts over the pelvis and thighs, hair on the back of the skull."""
+    """Material per body face (by its rest-pose centroid).
+
+    Shorts over the pelvis and thighs, hair on the back of the skull.
+    """
     c = rest.vertices[rest.faces].mean(axis=1)
     lab = rest.part_labels[rest.faces[:, 0]]
     mat = np.full(len(c), SKIN)
     hips = (lab == PART_INDEX["lower_torso"]) & (c[:, 2] < rest.joint("pelvis")[2] + 0.08)
-    thighs = np.isin(lab, [PART_INDEX["left_thigh"], PART_INDEX["right_thigh"]]) & (c[:, 2] > rest.joint("left_knee")[2] + 0.2)
+    thighs = np.isin(lab, [PART_INDEX["left_thigh"], PART_INDEX["right_thigh"]]) & (
+        c[:, 2] > rest.joint("left_knee")[2] + 0.2
+    )
     mat[hips | thighs] = SHORTS
     head = rest.joint("head")
     mat[(lab == PART_INDEX["head"]) & (c[:, 2] > head[2] + 0.05) & (c[:, 1] > head[1] - 0.04)] = HAIR
@@ -340,11 +360,19 @@ class _Room:
         return mesh
 
     def mesh(self) -> trimesh.Trimesh:
-        return trimesh.util.concatenate(self.meshes)
+        return _concatenate(self.meshes)
 
 
-def _pillow(bed: BedConfig, body_mesh: trimesh.Trimesh, head_mesh: trimesh.Trimesh, pxs: np.ndarray, pys: np.ndarray,
-            top: float, below: float, splat: bool = False) -> trimesh.Trimesh:  # fmt: skip
+def _pillow(
+    bed: BedConfig,
+    body_mesh: trimesh.Trimesh,
+    head_mesh: trimesh.Trimesh,
+    pxs: np.ndarray,
+    pys: np.ndarray,
+    top: float,
+    below: float,
+    splat: bool = False,
+) -> trimesh.Trimesh:
     """The pillow: a height field over (pxs, pys) at least ``top`` high, squeezed under the head
     (and under every body vertex with ``splat``; see :func:`_splat_min`)."""
     head_under = _underside(head_mesh, pxs, pys, top)
@@ -372,11 +400,12 @@ def _bed_frame(bed: BedConfig, x0: float, x1: float) -> trimesh.Trimesh:
         for sx in (-1, 1)
         for sy in (-1, 1)
     ]
-    return trimesh.util.concatenate([frame, *legs])
+    return _concatenate([frame, *legs])
 
 
-def _flat_bed(room: _Room, bed: BedConfig, body_mesh: trimesh.Trimesh | None,
-              head_mesh: trimesh.Trimesh | None) -> list[trimesh.Trimesh]:  # fmt: skip
+def _flat_bed(
+    room: _Room, bed: BedConfig, body_mesh: trimesh.Trimesh | None, head_mesh: trimesh.Trimesh | None
+) -> list[trimesh.Trimesh]:
     """The flat bed centred at the origin: mattress and pillow conforming to the body lying on it,
     if any. Returns the mattress and the pillow."""
     half_l, half_w = bed.length / 2, bed.width / 2
@@ -387,6 +416,7 @@ def _flat_bed(room: _Room, bed: BedConfig, body_mesh: trimesh.Trimesh | None,
     pxs = np.arange(half_l - 0.02 - px, half_l - 0.02 + 1e-9, bed.grid)
     pys = np.arange(-py / 2, py / 2 + 1e-9, bed.grid)
     if body_mesh is not None:
+        assert head_mesh is not None  # the callers pass both meshes or neither
         under = _underside(body_mesh, xs, ys, below)
         mattress_top = minimum_filter(np.minimum(bed.mattress_top, under), size=3, mode="nearest")
         pillow = _pillow(bed, body_mesh, head_mesh, pxs, pys, bed.mattress_top, below)
@@ -438,8 +468,15 @@ def _back_angle(points: np.ndarray, guess_deg: float) -> float:
     return float(np.degrees(angles[upper[0]]))
 
 
-def _raised_bed(room: _Room, bed: BedConfig, skin: np.ndarray, head: np.ndarray, trunk: np.ndarray, faces: np.ndarray,
-                guess_deg: float) -> tuple[np.ndarray, dict, list[trimesh.Trimesh]]:  # fmt: skip
+def _raised_bed(
+    room: _Room,
+    bed: BedConfig,
+    skin: np.ndarray,
+    head: np.ndarray,
+    trunk: np.ndarray,
+    faces: np.ndarray,
+    guess_deg: float,
+) -> tuple[np.ndarray, dict, list[trimesh.Trimesh]]:
     """Place the semi-recumbent body (pelvis at the origin) on a bed whose back section is raised.
 
     The back section's angle is the one the trunk's back rests on at buttocks and upper back
@@ -495,15 +532,17 @@ def _raised_bed(room: _Room, bed: BedConfig, skin: np.ndarray, head: np.ndarray,
     px, py = bed.pillow_size
     pus = np.arange(max(0.0, u_crown + 0.05 - px), min(back_len - 0.02, u_crown + 0.05) + 1e-9, bed.grid)
     pys = np.arange(-py / 2, py / 2 + 1e-9, bed.grid)
-    head_local = local.submesh([np.all(head[faces], axis=1)], append=True)
+    head_local = _submesh(local, np.all(head[faces], axis=1))
     pillow = _pillow(bed, local, head_local, pus, pys, 0.0, -bed.mattress_thickness, splat=True)
     pillow.vertices = pillow.vertices @ R_sec.T + hinge
     room.add(pillow, PILLOW, "bed")
 
     x_head = hinge[0] + back_len * math.cos(a)
     frame = _bed_frame(bed, x_foot, max(x_head, x_foot + bed.length))
-    plate = _box_mesh(hinge + R_sec @ [back_len / 2, 0.0, -bed.mattress_thickness - 0.015], (back_len, bed.width, 0.03), R_sec)
-    room.add(trimesh.util.concatenate([frame, plate]), FRAME, "bed")
+    plate = _box_mesh(
+        hinge + R_sec @ [back_len / 2, 0.0, -bed.mattress_thickness - 0.015], (back_len, bed.width, 0.03), R_sec
+    )
+    room.add(_concatenate([frame, plate]), FRAME, "bed")
     x1 = max(x_head, x_foot + bed.length)
     info = _bed_info(
         bed,
@@ -517,12 +556,15 @@ def _raised_bed(room: _Room, bed: BedConfig, skin: np.ndarray, head: np.ndarray,
     return offset, info, [flat, back, pillow]
 
 
-def _chair(room: _Room, cfg: ChairConfig, q: np.ndarray, labels: np.ndarray, faces: np.ndarray) -> tuple[dict, list[float]]:
+def _chair(
+    room: _Room, cfg: ChairConfig, q: np.ndarray, labels: np.ndarray, faces: np.ndarray
+) -> tuple[dict, list[float]]:
     """Build a chair fitted to a seated body given in its support frame S (x forward, z up, feet at z = 0).
 
     Everything is built in S; the caller maps it to W. Returns the chair's description (in S)
     and its footprint [x0, y0, x1, y1] in S.
     """
+
     def parts(*names: str) -> np.ndarray:
         return np.isin(labels, [PART_INDEX[p] for p in names])
 
@@ -533,7 +575,9 @@ def _chair(room: _Room, cfg: ChairConfig, q: np.ndarray, labels: np.ndarray, fac
     front = float(q[legs & (q[:, 2] < seat_low + 0.05), 0].min()) - 0.02  # clear of the calves
     yc = float(q[sit, 1].mean())
     half = max(cfg.seat_width / 2, float(np.abs(q[sit, 1] - yc).max()) + 0.03)
-    band = (q[:, 2] > seat_low - 0.01) & (q[:, 2] < nominal + cfg.backrest_height) & (np.abs(q[:, 1] - yc) < half + 0.02)
+    band = (
+        (q[:, 2] > seat_low - 0.01) & (q[:, 2] < nominal + cfg.backrest_height) & (np.abs(q[:, 1] - yc) < half + 0.02)
+    )
     back = float(q[band, 0].min()) - 0.003  # the backrest's front face touches the body's most posterior point
     grid = 0.012
     xs = np.arange(back, front + 1e-9, grid)
@@ -552,8 +596,12 @@ def _chair(room: _Room, cfg: ChairConfig, q: np.ndarray, labels: np.ndarray, fac
     for sx in (back + 0.02, front - 0.02):
         for sy in (yc - half + 0.02, yc + half - 0.02):
             room.box("seat", METAL, (sx, sy, leg_h / 2), (0.03, 0.03, leg_h))
-    room.box("seat", UPHOLSTERY, (back - 0.025, yc, bottom + (nominal + cfg.backrest_height - bottom) / 2),
-             (0.05, 2 * half, nominal + cfg.backrest_height - bottom))  # fmt: skip
+    room.box(
+        "seat",
+        UPHOLSTERY,
+        (back - 0.025, yc, bottom + (nominal + cfg.backrest_height - bottom) / 2),
+        (0.05, 2 * half, nominal + cfg.backrest_height - bottom),
+    )
     arm_top = nominal + cfg.armrest_height
     arms = (q[:, 2] > bottom) & (q[:, 2] < arm_top + 0.03) & (q[:, 0] > back - 0.01) & (q[:, 0] < front + 0.01)
     armrests = []
@@ -580,7 +628,9 @@ def _chair(room: _Room, cfg: ChairConfig, q: np.ndarray, labels: np.ndarray, fac
     return info, [back - 0.05, yc - outer, front, yc + outer]
 
 
-def _bystander(rng: np.random.Generator, R_world_support: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+def _bystander(
+    rng: np.random.Generator, R_world_support: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """A second adult standing (another body-model instance): vertices (feet on the floor, centred
     on their pelvis in x and y), faces, material per face and a description."""
     subject = sample_subject(int(rng.integers(2**31)))
@@ -617,7 +667,9 @@ class _Placer:
         inside = np.all((self.patient > box[0] - margin) & (self.patient < box[1] + margin), axis=1)
         return not inside.any()
 
-    def place(self, points: np.ndarray, start: np.ndarray, away: np.ndarray, step: float = 0.05, tries: int = 60) -> np.ndarray | None:
+    def place(
+        self, points: np.ndarray, start: np.ndarray, away: np.ndarray, step: float = 0.05, tries: int = 60
+    ) -> np.ndarray | None:
         """The offset (3,) that moves ``points`` (an item built around the origin) to ``start`` or
         further along ``away`` until it is free; None when it never is."""
         away = np.array([away[0], away[1], 0.0]) / max(np.linalg.norm(away[:2]), 1e-9)
@@ -661,8 +713,16 @@ def _item_boxes(name: str) -> list[tuple[int, tuple, tuple]]:
     raise ValueError(name)
 
 
-def _clutter(room: _Room, clutter: tuple[str, ...], placer: _Placer, centre: np.ndarray, toward_camera: np.ndarray,
-             on_bed: bool, bed: BedConfig | None, rng: np.random.Generator) -> list[dict]:  # fmt: skip
+def _clutter(
+    room: _Room,
+    clutter: tuple[str, ...],
+    placer: _Placer,
+    centre: np.ndarray,
+    toward_camera: np.ndarray,
+    on_bed: bool,
+    bed: BedConfig | None,
+    rng: np.random.Generator,
+) -> list[dict]:
     """Place the furniture items of ``clutter`` around the patient (``centre``: torso centre).
 
     On the bed, the table, monitor and bystander stand across the bed from the cameras and the
@@ -676,6 +736,7 @@ def _clutter(room: _Room, clutter: tuple[str, ...], placer: _Placer, centre: np.
         lat = -lat
     c = np.array([centre[0], centre[1], 0.0])
     if on_bed:
+        assert bed is not None  # the caller passes the bed the patient lies on
         # Start at the bed's edge and move outward until clear.
         edge = bed.width / 2 + 0.03
         spots = {
@@ -782,6 +843,7 @@ def build_scene(
     room = _Room()
     obstacles: list[np.ndarray] = []
     bed_tops: list[trimesh.Trimesh]
+    support_info: dict[str, Any]  # JSON-ready (Scene.support)
     flat = support == "bed" and posture != "semi_recumbent"
 
     if flat:
@@ -795,14 +857,19 @@ def build_scene(
         )
         skin = skin + offset
         body_mesh = trimesh.Trimesh(skin, posed.faces, process=False)
-        head_mesh = body_mesh.submesh([np.all(head[posed.faces], axis=1)], append=True)
+        head_mesh = _submesh(body_mesh, np.all(head[posed.faces], axis=1))
         room.add(body_mesh, _clothing(rest), "patient", posed.part_labels[posed.faces[:, 0]])
         bed_tops = _flat_bed(room, bed, body_mesh, head_mesh)
         support_info = {"type": "bed", "bed": _bed_info(bed, True, head_of_bed_deg=0.0)}
     elif support == "bed":
         d = posed.joint("thorax") - posed.joint("pelvis")
         elevation = math.degrees(math.atan2(d[2], math.hypot(d[0], d[1])))
-        room.add(trimesh.Trimesh(skin, posed.faces, process=False), _clothing(rest), "patient", posed.part_labels[posed.faces[:, 0]])
+        room.add(
+            trimesh.Trimesh(skin, posed.faces, process=False),
+            _clothing(rest),
+            "patient",
+            posed.part_labels[posed.faces[:, 0]],
+        )
         offset, bed_info, bed_tops = _raised_bed(room, bed, skin, head, torso, posed.faces, elevation)
         bed_info["trunk_elevation_deg"] = elevation if trunk_elevation_deg is None else float(trunk_elevation_deg)
         skin = skin + offset
@@ -824,7 +891,12 @@ def build_scene(
         t = np.array([0.25 - (by0 + by1) / 2, -(bed.width / 2 + 0.03) - scene.beside_bed + rear, 0.0])
         offset = t + np.array([0.0, 0.0, lift])  # S's z is W's: a pure translation of the body
         skin = skin + offset
-        room.add(trimesh.Trimesh(skin, posed.faces, process=False), _clothing(rest), "patient", posed.part_labels[posed.faces[:, 0]])
+        room.add(
+            trimesh.Trimesh(skin, posed.faces, process=False),
+            _clothing(rest),
+            "patient",
+            posed.part_labels[posed.faces[:, 0]],
+        )
         if support == "chair":
             for m, mat, part, obj in zip(seat.meshes, seat.material, seat.part, seat.object):
                 m.vertices = m.vertices @ R_ws.T + t
@@ -842,7 +914,9 @@ def build_scene(
             support_info = {
                 "type": "chair",
                 "seat_top": chair_info["seat_top"],
-                "seat_corners_xy": [xy(chair_info["seat_x"][i], chair_info["seat_y"][j]) for i in (0, 1) for j in (0, 1)],
+                "seat_corners_xy": [
+                    xy(chair_info["seat_x"][i], chair_info["seat_y"][j]) for i in (0, 1) for j in (0, 1)
+                ],
                 "backrest_point": (R_ws @ [chair_info["backrest_plane_x"], 0.0, chair_info["seat_top"]] + t).tolist(),
                 "backrest_normal": R_ws[:, 0].tolist(),
                 "backrest_top": chair_info["backrest_top"],
@@ -880,14 +954,22 @@ def build_scene(
         if toward_camera is None:
             toward_camera = view_direction(world_params.R_world_body()[0].double().numpy(), support == "bed")
         placer = _Placer(skin, obstacles)
-        items = _clutter(room, scene.clutter, placer, gt.vertices[gt.torso_mask].mean(axis=0),
-                         np.asarray(toward_camera, float), support == "bed", bed, rng)  # fmt: skip
+        items = _clutter(
+            room,
+            scene.clutter,
+            placer,
+            gt.vertices[gt.torso_mask].mean(axis=0),
+            np.asarray(toward_camera, float),
+            support == "bed",
+            bed,
+            rng,
+        )
         if "blanket" in scene.clutter and support == "bed":
             knee_x = float((gt.joint("left_knee")[0] + gt.joint("right_knee")[0]) / 2)
             x1 = min(knee_x + 0.22, float(gt.joint("pelvis")[0]) - 0.1)
             if posture == "semi_recumbent":
                 x1 = min(x1, support_info["bed"]["hinge"][0] - 0.05)
-            covered = trimesh.util.concatenate([room.meshes[0], *bed_tops])
+            covered = _concatenate([room.meshes[0], *bed_tops])
             x0 = float(support_info["bed"]["footprint_xy"][0][0]) + 0.03
             items.append(_blanket(room, bed, covered, x0, x1))
 

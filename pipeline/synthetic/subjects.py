@@ -157,7 +157,7 @@ def sample_subject(seed: int) -> Subject:
         phenotype=phenotype,
         local_changes=local,
         tissue_amplitude=float(rng.uniform(0.002, 0.006)),
-        tissue_waves=tuple(tuple(float(x) for x in row) for row in waves),
+        tissue_waves=tuple((float(kx), float(ky), float(kz), float(phase)) for kx, ky, kz, phase in waves),
         skin_tone=SKIN_TONES[int(rng.integers(len(SKIN_TONES)))],
         height_m=float(np.ptp(rest.vertices[:, 2])),
         mass_kg=mass,

@@ -38,7 +38,9 @@ async def attempt(loopback: bool) -> dict:
         out.update(
             frames={r: link.consumer(r).frames for r in ("fpv", "ultrasound")},
             relayed={r: c.frames for r, c in expert.consumers.items()},
-            candidates=sorted({ln.split()[4] for ln in headset.answer["sdp"].splitlines() if ln.startswith("a=candidate")}),
+            candidates=sorted(
+                {ln.split()[4] for ln in headset.answer["sdp"].splitlines() if ln.startswith("a=candidate")}
+            ),
             selected=len(pairs),
         )
         await expert.close()

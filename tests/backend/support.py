@@ -37,7 +37,7 @@ class LiveServer:
         self.thread: threading.Thread | None = None
         self.url = ""
 
-    def start(self) -> "LiveServer":
+    def start(self) -> LiveServer:
         self.app = create_app(self.settings, **self.app_kwargs)
         sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -108,7 +108,9 @@ def make_capture(rng: np.random.Generator, n_views: int = 2, n_points: int = 300
         for i in range(n_views)
     )
     pts = (0.3 * rng.normal(size=(n_points, 3))).astype(np.float32)
-    return Capture(views=views, pointcloud=PointCloud(pts), posture_hint="supine", metadata={"simulation": {"test": True}})
+    return Capture(
+        views=views, pointcloud=PointCloud(pts), posture_hint="supine", metadata={"simulation": {"test": True}}
+    )
 
 
 def capture_zip(tmp_path: Path, rng: np.random.Generator, name: str = "capture.zip", **kw) -> bytes:
@@ -153,7 +155,6 @@ async def wait_until(predicate, timeout: float = 10.0, interval: float = 0.05, w
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out waiting for {what}")
         await asyncio.sleep(interval)
-
 
 
 def simulated_zip(case, tmp_path: Path, name: str = "sim.zip") -> bytes:
@@ -210,8 +211,14 @@ def write_result(out_dir: Path, quality: dict[str, Any] | None = None) -> Path:
     before the quality check existed (no such key).
     """
     out_dir.mkdir(parents=True, exist_ok=True)
-    doc: dict[str, Any] = {"format": "pipg-registration", "version": 1, "body_model": "none", "posture": "supine",
-                           "planes": list(RESULT_TARGETS), "warnings": []}  # fmt: skip
+    doc: dict[str, Any] = {
+        "format": "pipg-registration",
+        "version": 1,
+        "body_model": "none",
+        "posture": "supine",
+        "planes": list(RESULT_TARGETS),
+        "warnings": [],
+    }
     if quality is not None:
         doc["quality"] = quality
     (out_dir / "result.json").write_text(json.dumps(doc, indent=1))
@@ -219,8 +226,16 @@ def write_result(out_dir: Path, quality: dict[str, Any] | None = None) -> Path:
     for plane, x in RESULT_TARGETS.items():
         T = look_at(np.array(x) + [0, 0, 0.1], np.array(x))  # the beam straight down into the patient ...
         T[:3, 3] = x  # ... from the probe face at x
-        targets.append({"plane": plane, "T_world_probe": T.tolist(), "position": x, "landmark": "test", "rule": "test",
-                        "on_surface": True})  # fmt: skip
+        targets.append(
+            {
+                "plane": plane,
+                "T_world_probe": T.tolist(),
+                "position": x,
+                "landmark": "test",
+                "rule": "test",
+                "on_surface": True,
+            }
+        )
     (out_dir / "targets.json").write_text(json.dumps({"targets": targets}))
     return out_dir
 
@@ -252,7 +267,8 @@ class StoredResult:
 
 
 def poll_until(predicate, timeout: float = 20.0, what: str = "condition"):
-    """Poll ``predicate`` every 0.1 s until it returns a true value (returned), or fail after ``timeout`` s (blocking)."""
+    """Poll ``predicate`` every 0.1 s until it returns a true value (returned), or fail after ``timeout`` s
+    (blocking)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         value = predicate()
@@ -262,15 +278,20 @@ def poll_until(predicate, timeout: float = 20.0, what: str = "condition"):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def registered_session(url: str, tmp_path: Path, rng: np.random.Generator, headers: dict[str, str] | None = None) -> dict:
+def registered_session(
+    url: str, tmp_path: Path, rng: np.random.Generator, headers: dict[str, str] | None = None
+) -> dict:
     """A new session with a capture and a finished registration (the server's registration function must be
     a :class:`StoredResult` of a passing result, e.g. ``write_result(dir)``); returns the creation answer."""
     import httpx
 
     s = httpx.post(f"{url}/api/sessions", headers=headers).json()
     zip_bytes = capture_zip(tmp_path, rng, name=f"capture-{s['id'][:8]}.zip")
-    r = httpx.post(f"{url}/api/sessions/{s['id']}/captures", content=zip_bytes,
-                   headers={**bearer(s["headset_token"]), "content-type": "application/zip"})  # fmt: skip
+    r = httpx.post(
+        f"{url}/api/sessions/{s['id']}/captures",
+        content=zip_bytes,
+        headers={**bearer(s["headset_token"]), "content-type": "application/zip"},
+    )
     assert r.status_code == 201, r.text
     r = httpx.post(f"{url}/api/sessions/{s['id']}/registrations", headers=bearer(s["expert_token"]))
     assert r.status_code == 202, r.text

@@ -5,7 +5,6 @@ from backend.app import create_app
 from backend.settings import MIB, Settings
 from tests.backend.support import LiveServer
 
-
 FILES_PATH = "/api/sessions/{session_id}/registrations/{registration_id}/files/{name}"
 CAPTURE_PATH = "/api/sessions/{session_id}/captures/{capture_id}"
 #: viser's client files, served without a token (the scene comes only over the ticketed websocket).
@@ -16,19 +15,30 @@ def test_openapi_is_complete(server):
     spec = httpx.get(f"{server.url}/openapi.json").json()
     paths = spec["paths"]
     expected = {
-        ("get", "/api/health"), ("get", "/api/spec"), ("post", "/api/sessions"), ("get", "/api/sessions/{session_id}"),
-        ("delete", "/api/sessions/{session_id}"), ("post", "/api/sessions/{session_id}/captures"),
-        ("post", "/api/sessions/{session_id}/registrations"), ("get", "/api/jobs/{job_id}"),
-        ("get", "/api/jobs/{job_id}/events"), ("post", "/api/jobs/{job_id}/cancel"),
-        ("post", "/api/sessions/{session_id}/webrtc/headset"), ("post", "/api/sessions/{session_id}/webrtc/expert"),
-        ("get", "/api/sessions/{session_id}/targets"), ("post", "/api/sessions/{session_id}/targets/{plane}/approve"),
-        ("post", "/api/sessions/{session_id}/targets/{plane}/reject"), ("get", "/api/sessions/{session_id}/audit"),
+        ("get", "/api/health"),
+        ("get", "/api/spec"),
+        ("post", "/api/sessions"),
+        ("get", "/api/sessions/{session_id}"),
+        ("delete", "/api/sessions/{session_id}"),
+        ("post", "/api/sessions/{session_id}/captures"),
+        ("post", "/api/sessions/{session_id}/registrations"),
+        ("get", "/api/jobs/{job_id}"),
+        ("get", "/api/jobs/{job_id}/events"),
+        ("post", "/api/jobs/{job_id}/cancel"),
+        ("post", "/api/sessions/{session_id}/webrtc/headset"),
+        ("post", "/api/sessions/{session_id}/webrtc/expert"),
+        ("get", "/api/sessions/{session_id}/targets"),
+        ("post", "/api/sessions/{session_id}/targets/{plane}/approve"),
+        ("post", "/api/sessions/{session_id}/targets/{plane}/reject"),
+        ("get", "/api/sessions/{session_id}/audit"),
         ("get", "/api/sessions/{session_id}/registrations/{registration_id}/files/{name}"),
         ("get", "/api/sessions/{session_id}/captures/{capture_id}"),
-        ("post", "/api/sessions/{session_id}/tokens"), ("get", "/api/deleted-sessions"),
+        ("post", "/api/sessions/{session_id}/tokens"),
+        ("get", "/api/deleted-sessions"),
         ("get", "/api/deleted-sessions/{session_id}"),
-        ("post", "/api/sessions/{session_id}/scene/tickets"), ("get", SCENE_CLIENT_PATH),
-    }  # fmt: skip
+        ("post", "/api/sessions/{session_id}/scene/tickets"),
+        ("get", SCENE_CLIENT_PATH),
+    }
     assert {(m, p) for p, ops in paths.items() for m in ops} == expected
     tags = {t["name"] for t in spec["tags"]}
     for path, ops in paths.items():
@@ -48,7 +58,8 @@ def test_openapi_is_complete(server):
     approve = paths["/api/sessions/{session_id}/targets/{plane}/approve"]["post"]
     assert {"404", "422"} <= set(approve["responses"])
     body = spec["components"]["schemas"]["RegistrationRequest"]["properties"]
-    assert body["mode"]["enum"] == ["full", "icp_only", "rgb_only"] and body["preset"]["enum"] == ["paper", "reachable", "all"]
+    assert body["mode"]["enum"] == ["full", "icp_only", "rgb_only"]
+    assert body["preset"]["enum"] == ["paper", "reachable", "all"]
 
 
 def test_static_console_is_served_when_present(tmp_path):
@@ -61,7 +72,10 @@ def test_static_console_is_served_when_present(tmp_path):
         assert httpx.get(f"{srv.url}/api/health").json()["status"] == "ok", "the API wins over the mount"
     finally:
         srv.stop()
-    assert not any(getattr(r, "name", None) == "console" for r in create_app(Settings(data_dir=tmp_path / "d"), static_dir=tmp_path / "none").routes)
+    assert not any(
+        getattr(r, "name", None) == "console"
+        for r in create_app(Settings(data_dir=tmp_path / "d"), static_dir=tmp_path / "none").routes
+    )
 
 
 def test_settings_from_env(monkeypatch, tmp_path):

@@ -84,9 +84,11 @@ def test_roles_and_sessions_are_enforced(server):
         assert r.status_code == 404 and r.json()["detail"] == "no such session no-such-id", r.text
     r = httpx.get(f"{server.url}/api/sessions/no-such-id", headers=bearer(new_token()))
     assert r.status_code == 401, "an unknown token learns nothing"
-    for header, detail in [("Basic dXNlcjpwYXNz", "expected 'Authorization: Bearer <token>', not the 'Basic' scheme"),
-                           (s["expert_token"], "expected 'Authorization: Bearer <token>'"),
-                           ("Bearer", "the bearer token is empty")]:  # fmt: skip
+    for header, detail in [
+        ("Basic dXNlcjpwYXNz", "expected 'Authorization: Bearer <token>', not the 'Basic' scheme"),
+        (s["expert_token"], "expected 'Authorization: Bearer <token>'"),
+        ("Bearer", "the bearer token is empty"),
+    ]:
         for path in ("", "/audit"):
             r = httpx.get(url + path, headers={"Authorization": header})
             assert r.status_code == 401 and detail in r.json()["detail"], (header, path, r.text)
@@ -94,7 +96,9 @@ def test_roles_and_sessions_are_enforced(server):
     r = httpx.get(f"{server.url}/api/jobs/{job.id}", headers={"Authorization": "Basic dXNlcjpwYXNz"})
     assert r.status_code == 401 and "not the 'Basic' scheme" in r.json()["detail"]
 
-    r = httpx.post(f"{url}/captures", content=b"x", headers={**bearer(s["expert_token"]), "content-type": "application/zip"})
+    r = httpx.post(
+        f"{url}/captures", content=b"x", headers={**bearer(s["expert_token"]), "content-type": "application/zip"}
+    )
     assert r.status_code == 403 and "needs the headset token" in r.json()["detail"]
     r = httpx.post(f"{url}/webrtc/expert", json={"sdp": "", "type": "offer"}, headers=bearer(s["headset_token"]))
     assert r.status_code == 403 and "needs the expert token" in r.json()["detail"]
@@ -142,7 +146,9 @@ def test_operator_token_gates_session_creation(operator_server):
     s = r.json()
     info = httpx.get(f"{url}/{s['id']}", headers=bearer(s["expert_token"])).json()
     assert info["label"] == "bay 2"
-    assert httpx.get(f"{url}/{s['id']}", headers=bearer("op-secret")).status_code == 401, "the operator token is no session token"
+    assert httpx.get(f"{url}/{s['id']}", headers=bearer("op-secret")).status_code == 401, (
+        "the operator token is no session token"
+    )
 
 
 # --------------------------------------------------------------------------- named tokens (issue 13, item 11)
@@ -161,8 +167,9 @@ def _issue(url: str, sid: str, credential: str, name: str, role: str = "expert")
 
 
 def _decide(url: str, sid: str, token: str, plane: str, verb: str, client: str) -> httpx.Response:
-    return httpx.post(f"{url}/api/sessions/{sid}/targets/{plane}/{verb}",
-                      headers={**bearer(token), "X-PIPG-Client": client})  # fmt: skip
+    return httpx.post(
+        f"{url}/api/sessions/{sid}/targets/{plane}/{verb}", headers={**bearer(token), "X-PIPG-Client": client}
+    )
 
 
 def test_a_named_tokens_decisions_are_audited_with_its_name(stored_server, tmp_path, rng):
@@ -199,21 +206,31 @@ def test_a_token_cannot_name_itself_otherwise(server):
         assert r.status_code == 403 and "a named token cannot issue tokens" in r.json()["detail"], r.text
     for credential, status in [(s["headset_token"], 403), (other["expert_token"], 403), (new_token(), 401)]:
         assert _issue(url, s["id"], credential, "Dr. Eve").status_code == status
-    r = httpx.post(f"{url}/api/sessions/{s['id']}/tokens", content=b'{"name": "Dr. Eve", ', headers={"content-type": "application/json"})
+    r = httpx.post(
+        f"{url}/api/sessions/{s['id']}/tokens",
+        content=b'{"name": "Dr. Eve", ',
+        headers={"content-type": "application/json"},
+    )
     assert r.status_code == 401, "the credential is checked before the body is read"
     for name in ("operator", "Expert", " system ", "", "   ", "Dr.\nEve", "x" * 101):
         r = _issue(url, s["id"], s["expert_token"], name)
         assert r.status_code == 422, (name, r.text)
     assert _issue(url, s["id"], s["expert_token"], "Dr. Eve", role="operator").status_code == 422
-    r = httpx.post(f"{url}/api/sessions/{s['id']}/tokens", json={"name": "Dr. Eve", "actor_name": "Dr. Ada"},
-                   headers=bearer(s["expert_token"]))  # fmt: skip
+    r = httpx.post(
+        f"{url}/api/sessions/{s['id']}/tokens",
+        json={"name": "Dr. Eve", "actor_name": "Dr. Ada"},
+        headers=bearer(s["expert_token"]),
+    )
     assert r.status_code == 422, "no field but name and role"
     nurse = _issue(url, s["id"], s["expert_token"], "nurse Kim", role="headset").json()["token"]
     assert httpx.get(f"{url}/api/sessions/{s['id']}", headers=bearer(nurse)).json()["role"] == "headset"
     assert _decide(url, s["id"], nurse, "plax", "approve", "x").status_code == 403, "a headset token, named or not"
     assert httpx.get(f"{url}/api/sessions/{other['id']}", headers=bearer(ada)).status_code == 403
-    issued = [e for e in httpx.get(f"{url}/api/sessions/{s['id']}/audit", headers=bearer(s["expert_token"])).json()["entries"]
-              if e["action"] == "token_issued"]  # fmt: skip
+    issued = [
+        e
+        for e in httpx.get(f"{url}/api/sessions/{s['id']}/audit", headers=bearer(s["expert_token"])).json()["entries"]
+        if e["action"] == "token_issued"
+    ]
     assert [e["details"]["name"] for e in issued] == ["Dr. Ada", "nurse Kim"], "refused issues leave nothing"
     assert httpx.delete(f"{url}/api/sessions/{s['id']}", headers=bearer(ada)).status_code == 204
     assert httpx.get(f"{url}/api/sessions/{s['id']}", headers=bearer(nurse)).status_code == 401, "gone with the session"
@@ -229,4 +246,6 @@ def test_with_an_operator_token_only_the_operator_issues_named_tokens(operator_s
     assert r.status_code == 201, r.text
     audit = httpx.get(f"{url}/api/sessions/{s['id']}/audit", headers=bearer(r.json()["token"])).json()["entries"]
     assert [(e["action"], e["actor"], e["actor_name"]) for e in audit] == [
-        ("session_created", "operator", "operator"), ("token_issued", "operator", "operator")]  # fmt: skip
+        ("session_created", "operator", "operator"),
+        ("token_issued", "operator", "operator"),
+    ]

@@ -26,8 +26,11 @@ def _upload(server, session, body: bytes, content_type="application/zip", **kw):
 
 def _stored_files(server):
     """Files under the data directory but the database and the disk reserve (set aside at start)."""
-    return sorted(p.relative_to(server.settings.data_dir).as_posix() for p in server.settings.data_dir.rglob("*")
-                  if p.is_file() and "sqlite" not in p.name and p.name != "reserve")  # fmt: skip
+    return sorted(
+        p.relative_to(server.settings.data_dir).as_posix()
+        for p in server.settings.data_dir.rglob("*")
+        if p.is_file() and "sqlite" not in p.name and p.name != "reserve"
+    )
 
 
 def _assert_nothing_stored(server, session):
@@ -122,7 +125,9 @@ def test_truncated_zip_is_rejected(server, session, tmp_path, rng):
         (lambda n, d: None if n == "pointcloud.npz" else d, "pointcloud.npz: file is missing"),
         (lambda n, d: b"{broken" if n == "manifest.json" else d, "not valid JSON"),
         (
-            lambda n, d: json.dumps({**json.loads(d), "posture_hint": "sitting"}).encode() if n == "manifest.json" else d,
+            lambda n, d: (
+                json.dumps({**json.loads(d), "posture_hint": "sitting"}).encode() if n == "manifest.json" else d
+            ),
             "posture_hint",
         ),
     ],

@@ -60,8 +60,13 @@ async def _req(method: str, url: str, token: str | None = None, **kw) -> httpx.R
 
 
 async def _upload(url: str, session: dict, body: bytes) -> str:
-    r = await _req("POST", f"{url}/api/sessions/{session['id']}/captures", session["headset_token"], content=body,
-                   headers={"content-type": "application/zip"})  # fmt: skip
+    r = await _req(
+        "POST",
+        f"{url}/api/sessions/{session['id']}/captures",
+        session["headset_token"],
+        content=body,
+        headers={"content-type": "application/zip"},
+    )
     assert r.status_code == 201, r.text
     return r.json()["capture_id"]
 
@@ -87,7 +92,9 @@ async def flow(tmp_path_factory):
         cid_a = await _upload(server.url, a, simulated_zip(case_a, tmp, "a.zip"))
         await _upload(server.url, b, simulated_zip(case_b, tmp, "b.zip"))
         await headset.channel.request(CaptureReady(cid_a))
-        ja = await _req("POST", f"{server.url}/api/sessions/{a['id']}/registrations", a["headset_token"], json={"preset": "all"})
+        ja = await _req(
+            "POST", f"{server.url}/api/sessions/{a['id']}/registrations", a["headset_token"], json={"preset": "all"}
+        )
         jb = await _req("POST", f"{server.url}/api/sessions/{b['id']}/registrations", b["expert_token"])
         assert ja.status_code == jb.status_code == 202, (ja.text, jb.text)
         job_a, job_b = await asyncio.gather(
@@ -117,9 +124,12 @@ async def _target(flow: Flow, session: dict, plane: str) -> dict:
     return next(t for t in (await _targets(flow, session))["targets"] if t["plane"] == plane)
 
 
-async def _decide(flow: Flow, session: dict, plane: str, verb: str, body: dict | None = None, expect: int = 200) -> dict:
-    r = await _req("POST", f"{flow.url}/api/sessions/{session['id']}/targets/{plane}/{verb}", session["expert_token"],
-                   json=body)  # fmt: skip
+async def _decide(
+    flow: Flow, session: dict, plane: str, verb: str, body: dict | None = None, expect: int = 200
+) -> dict:
+    r = await _req(
+        "POST", f"{flow.url}/api/sessions/{session['id']}/targets/{plane}/{verb}", session["expert_token"], json=body
+    )
     assert r.status_code == expect, r.text
     return r.json()
 
@@ -254,7 +264,9 @@ async def test_proposed_and_rejected_targets_never_reach_the_headset(flow):
     for m in sent:  # every pose the headset ever got is an approval, with exactly the approved pose
         assert m.approval_id in approvals and m.plane == approvals[m.approval_id]["plane"]
         assert np.allclose(m.T_world_probe, approvals[m.approval_id]["details"]["T_world_probe"], rtol=0, atol=1e-12)
-    never_approved = {t["plane"] for t in (await _targets(flow, flow.a))["targets"]} - {e["plane"] for e in approvals.values()}
+    never_approved = {t["plane"] for t in (await _targets(flow, flow.a))["targets"]} - {
+        e["plane"] for e in approvals.values()
+    }
     assert "psax" in never_approved and not never_approved & {m.plane for m in sent}
     states = {t["plane"]: t["state"] for t in (await _targets(flow, flow.a))["targets"]}
     assert states["psax"] == states["lung_r_ant_upper"] == "rejected"
@@ -268,7 +280,12 @@ async def test_an_adjusted_approval_replaces_the_previous_one_and_repeats_change
     T = _adjusted(proposed, 0.02, degrees=5.0)
     out = await _decide(flow, flow.a, "a4c", "approve", {"T_world_probe": T.tolist()})
     second = out["approval"]["approval_id"]
-    assert out["created"] and out["approval"]["adjusted"] and out["superseded"]["approval_id"] == first and out["sent"] == 2
+    assert (
+        out["created"]
+        and out["approval"]["adjusted"]
+        and out["superseded"]["approval_id"] == first
+        and out["sent"] == 2
+    )
     m1 = await _target_message(flow.headset, lambda m: m.plane == "a4c")
     m2 = await _target_message(flow.headset, lambda m: m.plane == "a4c")
     assert isinstance(m1, TargetWithdrawn) and m1.approval_id == first, "the old approval is withdrawn first"
@@ -306,8 +323,13 @@ async def test_invalid_adjustments_are_refused_and_change_nothing(flow):
         ({"T_world_probe": [[float("nan")] * 4] * 4}, None),
         ({"pose": proposed.tolist()}, None),
     ]:
-        r = await _req("POST", f"{flow.url}/api/sessions/{b['id']}/targets/plax/approve", b["expert_token"],
-                       content=json.dumps(body), headers={"content-type": "application/json"})  # fmt: skip
+        r = await _req(
+            "POST",
+            f"{flow.url}/api/sessions/{b['id']}/targets/plax/approve",
+            b["expert_token"],
+            content=json.dumps(body),
+            headers={"content-type": "application/json"},
+        )
         assert r.status_code == 422, (body, r.text)
         if reason:
             assert reason in r.text, r.text
@@ -327,7 +349,9 @@ async def test_invalid_adjustments_are_refused_and_change_nothing(flow):
 async def test_targets_as_the_headset_sees_them(flow):
     expert = await _targets(flow, flow.a)
     headset = await _targets(flow, flow.a, role="headset")
-    assert [(t["plane"], t["state"]) for t in headset["targets"]] == [(t["plane"], t["state"]) for t in expert["targets"]]
+    assert [(t["plane"], t["state"]) for t in headset["targets"]] == [
+        (t["plane"], t["state"]) for t in expert["targets"]
+    ]
     for t in headset["targets"]:
         assert t["T_world_probe"] is t["position"] is t["wxyz"] is None, "the headset never sees an unapproved pose"
     assert any(t["approval"] for t in headset["targets"]), "approved targets carry the approved pose"
@@ -341,13 +365,24 @@ async def test_targets_as_the_headset_sees_them(flow):
     assert isinstance(expert["quality"]["ok"], bool) and isinstance(expert["quality"]["reasons"], list)
     same = await _targets(flow, flow.a, registration_id=_registration_id(flow, "a"))
     assert same == expert
-    r = await _req("GET", f"{flow.url}/api/sessions/{flow.a['id']}/targets", flow.a["expert_token"],
-                   params={"registration_id": _registration_id(flow, "b")})  # fmt: skip
+    r = await _req(
+        "GET",
+        f"{flow.url}/api/sessions/{flow.a['id']}/targets",
+        flow.a["expert_token"],
+        params={"registration_id": _registration_id(flow, "b")},
+    )
     assert r.status_code == 404
     fresh = (await _req("POST", f"{flow.url}/api/sessions")).json()
-    assert await _targets(flow, fresh) == {"registration_id": None, "capture_id": None, "created_at": None,
-                                           "quality": None, "targets": []}  # fmt: skip
-    assert (await _decide(flow, fresh, "plax", "approve", expect=404))["detail"].startswith("this session has no registration")
+    assert await _targets(flow, fresh) == {
+        "registration_id": None,
+        "capture_id": None,
+        "created_at": None,
+        "quality": None,
+        "targets": [],
+    }
+    assert (await _decide(flow, fresh, "plax", "approve", expect=404))["detail"].startswith(
+        "this session has no registration"
+    )
 
 
 async def test_the_audit_log_records_every_decision(flow):
@@ -395,17 +430,24 @@ async def test_registration_result_files(flow, tmp_path):
     assert r.status_code == 403 and "unapproved" in r.json()["detail"]
     for name in ("pipg.sqlite3", "result.json.bak", "..%2F..%2Fpipg.sqlite3"):
         assert (await _req("GET", f"{base}/{name}", b["expert_token"])).status_code == 404, name
-    r = await _req("GET", f"{flow.url}/api/sessions/{b['id']}/registrations/{_registration_id(flow, 'a')}/files/result.json",
-                   b["expert_token"])  # fmt: skip
+    r = await _req(
+        "GET",
+        f"{flow.url}/api/sessions/{b['id']}/registrations/{_registration_id(flow, 'a')}/files/result.json",
+        b["expert_token"],
+    )
     assert r.status_code == 404, "another session's registration"
 
 
 async def test_cancelling_a_running_registration_stores_nothing(flow):
     b = flow.b
-    r = await _req("POST", f"{flow.url}/api/sessions/{b['id']}/registrations", b["expert_token"], json={"mode": "icp_only"})
+    r = await _req(
+        "POST", f"{flow.url}/api/sessions/{b['id']}/registrations", b["expert_token"], json={"mode": "icp_only"}
+    )
     job_id = r.json()["job_id"]
     deadline = asyncio.get_running_loop().time() + 120
-    while (job := (await _req("GET", f"{flow.url}/api/jobs/{job_id}", b["expert_token"])).json())["stage"] not in PIPELINE_STAGES:
+    while (job := (await _req("GET", f"{flow.url}/api/jobs/{job_id}", b["expert_token"])).json())[
+        "stage"
+    ] not in PIPELINE_STAGES:
         assert job["state"] in ("queued", "running") and asyncio.get_running_loop().time() < deadline, job
         await asyncio.sleep(0.05)
     await _req("POST", f"{flow.url}/api/jobs/{job_id}/cancel", b["expert_token"])
@@ -426,7 +468,9 @@ async def test_a_restart_keeps_everything_and_the_headset_is_resent_what_it_must
     await wait_until(lambda: srv.ctx.storage.get_approval(shown).acked_at is not None, 10, what="the ack of ssn")
     await flow.headset.close()
     await wait_until(lambda: srv.ctx.hub.headset(a["id"]) is None, 15, what="the server to drop the headset")
-    await wait_until(lambda: srv.call(lambda: len(srv.ctx.approvals._tasks)) == 0, 10, what="no ack is awaited any more")
+    await wait_until(
+        lambda: srv.call(lambda: len(srv.ctx.approvals._tasks)) == 0, 10, what="no ack is awaited any more"
+    )
     # decided while the headset is away: nothing can be sent now
     out = await _decide(flow, a, "ssn", "reject", {"reason": "changed my mind"})
     assert out["withdrawn"]["approval_id"] == shown and out["sent"] == 0
@@ -435,8 +479,11 @@ async def test_a_restart_keeps_everything_and_the_headset_is_resent_what_it_must
 
     async def state(session):
         info = (await _req("GET", f"{flow.url}/api/sessions/{session['id']}", session["expert_token"])).json()
-        return ({k: info[k] for k in ("id", "created_at", "label", "captures", "jobs", "registrations")},
-                await _targets(flow, session), await _audit(flow, session))  # fmt: skip
+        return (
+            {k: info[k] for k in ("id", "created_at", "label", "captures", "jobs", "registrations")},
+            await _targets(flow, session),
+            await _audit(flow, session),
+        )
 
     before = [await state(s) for s in (flow.a, flow.b)]
     await asyncio.to_thread(srv.stop)
@@ -455,8 +502,13 @@ async def test_a_restart_keeps_everything_and_the_headset_is_resent_what_it_must
         assert isinstance(got[0], TargetWithdrawn) and got[0].approval_id == shown, "the missed withdrawal comes first"
         assert {(m.approval_id, m.plane) for m in got if isinstance(m, TargetApproved)} == set(active.items())
         storage = srv.ctx.storage
-        await wait_until(lambda: storage.get_approval(pending["approval"]["approval_id"]).acked_at is not None, 10,
-                         what="the ack of the approval made while the headset was away")  # fmt: skip
-        await wait_until(lambda: storage.get_approval(shown).withdrawal_acked_at is not None, 10, what="the withdrawal's ack")
+        await wait_until(
+            lambda: storage.get_approval(pending["approval"]["approval_id"]).acked_at is not None,
+            10,
+            what="the ack of the approval made while the headset was away",
+        )
+        await wait_until(
+            lambda: storage.get_approval(shown).withdrawal_acked_at is not None, 10, what="the withdrawal's ack"
+        )
     finally:
         await headset.close()

@@ -27,8 +27,9 @@ def small_disk(tmp_path) -> Path:
     mnt.mkdir()
     if os.geteuid() != 0:
         pytest.skip("mounting a small tmpfs (a disk that really fills up) needs root")
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(mnt)], capture_output=True, text=True,
-                          check=False)
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(mnt)], capture_output=True, text=True, check=False
+    )
     if done.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
     yield mnt
@@ -56,12 +57,21 @@ def test_a_full_disk_answers_507_on_writes_and_still_deletes(small_disk, setting
         url = srv.url
         s = httpx.post(f"{url}/api/sessions", json={"label": "bed 3"}).json()
         upload = {**bearer(s["headset_token"]), "content-type": "application/zip"}
-        assert httpx.post(f"{url}/api/sessions/{s['id']}/captures", content=capture_zip(tmp_path, rng), headers=upload).status_code == 201
+        assert (
+            httpx.post(
+                f"{url}/api/sessions/{s['id']}/captures", content=capture_zip(tmp_path, rng), headers=upload
+            ).status_code
+            == 201
+        )
         filler = _fill(small_disk)
 
         created = httpx.post(f"{url}/api/sessions")
-        assert created.status_code == 507 and "disk holding the PIPG data is full" in created.json()["detail"], created.text
-        r = httpx.post(f"{url}/api/sessions/{s['id']}/captures", content=capture_zip(tmp_path, rng, "2.zip"), headers=upload)
+        assert created.status_code == 507 and "disk holding the PIPG data is full" in created.json()["detail"], (
+            created.text
+        )
+        r = httpx.post(
+            f"{url}/api/sessions/{s['id']}/captures", content=capture_zip(tmp_path, rng, "2.zip"), headers=upload
+        )
         assert r.status_code == 507 and "the upload was not stored" in r.json()["detail"], r.text
         assert not any(srv.ctx.storage.tmp_dir.iterdir()), "no partial upload left"
         info = httpx.get(f"{url}/api/sessions/{s['id']}", headers=bearer(s["expert_token"])).json()

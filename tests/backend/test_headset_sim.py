@@ -71,7 +71,10 @@ def test_wxyz_and_target_description():
     turned = Rotation.from_euler("z", 270, degrees=True).as_matrix()
     assert np.allclose(wxyz(turned), [math.cos(math.pi / 4), 0, 0, -math.sin(math.pi / 4)]), "w is never negative"
     msg = TargetApproved("plax", make_transform(R, [0.5, -0.0283, 0.839]), "a1", "r1")
-    assert describe_target(msg) == "plax: position (500.0, -28.3, 839.0) mm, wxyz (0.7071, 0.0000, 0.0000, 0.7071), approval a1"
+    assert (
+        describe_target(msg)
+        == "plax: position (500.0, -28.3, 839.0) mm, wxyz (0.7071, 0.0000, 0.0000, 0.7071), approval a1"
+    )
 
 
 def test_config_and_arguments():
@@ -81,10 +84,18 @@ def test_config_and_arguments():
         HeadsetSimConfig("http://x", create=True, exit_after_approvals=0)
     p = argparse.ArgumentParser()
     command.register(p.add_subparsers())
-    a = p.parse_args(["headset-sim", "--create", "--loopback", "--preset", "small", "--exit-after-approvals", "2",
-                      "--no-register"])  # fmt: skip
+    a = p.parse_args(
+        ["headset-sim", "--create", "--loopback", "--preset", "small", "--exit-after-approvals", "2", "--no-register"]
+    )
     assert (a.server, a.create, a.loopback, a.preset, a.exit_after_approvals, a.no_register, a.posture) == (
-        "http://127.0.0.1:8000", True, True, "small", 2, True, "supine")  # fmt: skip
+        "http://127.0.0.1:8000",
+        True,
+        True,
+        "small",
+        2,
+        True,
+        "supine",
+    )
     with pytest.raises(SystemExit):
         p.parse_args(["headset-sim", "--posture", "kneeling"])
 
@@ -128,8 +139,9 @@ async def test_run_headset_in_process_streams_uploads_and_stops_cleanly_when_can
     try:
         s = httpx.post(f"{srv.url}/api/sessions").json()
         lines: list[str] = []
-        config = HeadsetSimConfig(srv.url, s["id"], s["headset_token"], loopback=True, request_registration=False,
-                                  pose_interval_s=60.0)  # fmt: skip
+        config = HeadsetSimConfig(
+            srv.url, s["id"], s["headset_token"], loopback=True, request_registration=False, pose_interval_s=60.0
+        )
         baseline = len(asyncio.all_tasks())
         task = asyncio.create_task(run_headset(config, case=case, out=lines.append))
 
@@ -138,10 +150,17 @@ async def test_run_headset_in_process_streams_uploads_and_stops_cleanly_when_can
                 return (await c.get(f"{srv.url}/api/sessions/{s['id']}", headers=bearer(s["expert_token"]))).json()
 
         deadline = time.monotonic() + 60
+
         def ready(i):
-            # The headset prints its line after the upload's response, which can come after the server lists the capture.
+            # The headset prints its line after the upload's response, which can come after the server lists
+            # the capture.
             uploaded = "waiting for the expert to start the registration" in lines
-            return uploaded and i["captures"] and i["headset"]["camera_pose"] and i["video"].get("ultrasound", {}).get("frames")
+            return (
+                uploaded
+                and i["captures"]
+                and i["headset"]["camera_pose"]
+                and i["video"].get("ultrasound", {}).get("frames")
+            )
 
         while not ready(i := await info()):
             assert not task.done(), task.exception() if task.done() else None
@@ -194,9 +213,23 @@ def test_headset_sim_end_to_end_against_pipg_serve(tmp_path):
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
     serve = subprocess.Popen(
-        [sys.executable, "-c", LAUNCH, "serve", "--port", str(port), "--data-dir", str(tmp_path / "data"), "--webrtc-loopback"],
-        cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-c",
+            LAUNCH,
+            "serve",
+            "--port",
+            str(port),
+            "--data-dir",
+            str(tmp_path / "data"),
+            "--webrtc-loopback",
+        ],
+        cwd=REPO,
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     sim = None
     try:
         deadline = time.monotonic() + 60
@@ -209,10 +242,30 @@ def test_headset_sim_end_to_end_against_pipg_serve(tmp_path):
             assert serve.poll() is None and time.monotonic() < deadline, "pipg serve did not come up"
             time.sleep(0.1)
         sim = subprocess.Popen(
-            [sys.executable, "-c", LAUNCH, "headset-sim", "--server", url, "--create", "--loopback", "--preset", "small",
-             "--seed", "32", "--exit-after-approvals", "1", "--fps", "5"],
-            cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-c",
+                LAUNCH,
+                "headset-sim",
+                "--server",
+                url,
+                "--create",
+                "--loopback",
+                "--preset",
+                "small",
+                "--seed",
+                "32",
+                "--exit-after-approvals",
+                "1",
+                "--fps",
+                "5",
+            ],
+            cwd=REPO,
+            env=_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         out: list[str] = []
         session = expert = None
         deadline = time.monotonic() + 300
@@ -231,7 +284,9 @@ def test_headset_sim_end_to_end_against_pipg_serve(tmp_path):
         assert info["headset"]["connected"] and info["headset"]["client"] == "pipg-headset-sim"
         assert all(info["video"][r]["frames"] > 0 for r in ("fpv", "ultrasound"))
         assert info["headset"]["camera_pose"] is not None
-        assert info["jobs"][0]["state"] == "done" and info["jobs"][0]["params"]["capture_id"] == info["captures"][0]["id"]
+        assert (
+            info["jobs"][0]["state"] == "done" and info["jobs"][0]["params"]["capture_id"] == info["captures"][0]["id"]
+        )
         audit = httpx.get(f"{url}/api/sessions/{session}/audit", headers=bearer(expert)).json()
         stored = next(e for e in audit["entries"] if e["action"] == "registration_stored")
         assert stored["details"]["client"] == "pipg-headset-sim", "the audit log names the program that asked"
@@ -244,8 +299,10 @@ def test_headset_sim_end_to_end_against_pipg_serve(tmp_path):
         text = "".join(out) + rest
         T = np.asarray(approval["T_world_probe"])
         p, q = T[:3, 3] * 1000, wxyz(T[:3, :3])
-        expected = (f"APPROVED plax: position ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm, "
-                    f"wxyz ({q[0]:.4f}, {q[1]:.4f}, {q[2]:.4f}, {q[3]:.4f}), approval {approval['approval_id']}")  # fmt: skip
+        expected = (
+            f"APPROVED plax: position ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm, "
+            f"wxyz ({q[0]:.4f}, {q[1]:.4f}, {q[2]:.4f}, {q[3]:.4f}), approval {approval['approval_id']}"
+        )
         assert expected in text, text
         assert "job " in text and "fitting" in text, "it showed the job's progress"
         assert text.rstrip().endswith("done: 1 approved target(s) received and acknowledged")

@@ -67,15 +67,26 @@ def test_validation_errors_name_the_problem_without_echoing_the_input(server):
     sid = httpx.post(f"{server.url}/api/sessions").json()
     big = httpx.post(f"{server.url}/api/sessions", json={"label": "x" * 500_000})
     assert big.status_code == 422 and len(big.content) < 1000, len(big.content)
-    assert big.json()["detail"] == [{"loc": ["body", "label"], "msg": "String should have at most 200 characters",
-                                     "type": "string_too_long", "ctx": {"max_length": 200}}]  # fmt: skip
-    many = httpx.post(f"{server.url}/api/sessions/{sid['id']}/registrations", headers=bearer(sid["expert_token"]),
-                      json={f"field_{i}_{'y' * 1000}": i for i in range(500)})  # fmt: skip
+    assert big.json()["detail"] == [
+        {
+            "loc": ["body", "label"],
+            "msg": "String should have at most 200 characters",
+            "type": "string_too_long",
+            "ctx": {"max_length": 200},
+        }
+    ]
+    many = httpx.post(
+        f"{server.url}/api/sessions/{sid['id']}/registrations",
+        headers=bearer(sid["expert_token"]),
+        json={f"field_{i}_{'y' * 1000}": i for i in range(500)},
+    )
     issues = many.json()["detail"]
     assert many.status_code == 422 and len(many.content) < 20_000, len(many.content)
     assert len(issues) == 21 and issues[-1] == {"loc": [], "msg": "and 480 more problems", "type": "too_many_errors"}
     assert all(len(str(p)) < 300 for issue in issues for p in issue["loc"]), "long field names are trimmed"
-    nan = httpx.post(f"{server.url}/api/sessions", content=b'{"label": NaN}', headers={"content-type": "application/json"})
+    nan = httpx.post(
+        f"{server.url}/api/sessions", content=b'{"label": NaN}', headers={"content-type": "application/json"}
+    )
     assert nan.status_code == 422 and "input" not in nan.json()["detail"][0]
 
 

@@ -88,7 +88,9 @@ async def test_failure_is_stored_and_the_runner_goes_on(runner, sid):
         raise PipgError("capture has no views")
 
     failed = await _finished(runner, runner.submit(sid, "boom", boom).id)
-    assert failed.state == "failed" and failed.error == "ValueError: the point cloud is empty" and failed.stage == "parse"
+    assert (
+        failed.state == "failed" and failed.error == "ValueError: the point cloud is empty" and failed.stage == "parse"
+    )
     assert (await _finished(runner, runner.submit(sid, "user", user_error).id)).error == "capture has no views"
     bad_result = await _finished(runner, runner.submit(sid, "obj", lambda p: object()).id)
     assert bad_result.state == "failed" and "JSON" in bad_result.error

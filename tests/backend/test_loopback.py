@@ -45,8 +45,14 @@ def _netns_available() -> bool:
 def test_webrtc_works_where_loopback_is_the_only_interface():
     """In a network namespace with only ``lo``: no candidates without the option, full video with it."""
     cmd = f"ip link set lo up && exec {sys.executable} -m tests.backend.loopback_netns"
-    r = subprocess.run(["unshare", "-rn", "sh", "-c", cmd], cwd=REPO, capture_output=True, text=True, timeout=120,
-                       env={**os.environ, "PYTHONPATH": str(REPO)})  # fmt: skip
+    r = subprocess.run(
+        ["unshare", "-rn", "sh", "-c", cmd],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     without, with_ = json.loads(r.stdout.strip().splitlines()[-1])
     assert "no ICE candidates" in without["error"], "aioice alone gathers nothing on a loopback-only host"

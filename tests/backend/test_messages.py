@@ -91,9 +91,21 @@ def test_the_heartbeat_goes_both_ways_and_is_acknowledged():
         ('{"type": "camera_pose", "seq": true}', "'seq'", None),
         ('{"type": "teleport", "seq": 1}', "unknown message type 'teleport'", 1),
         ('{"type": "camera_pose", "seq": 2, "t": 0, "T_world_camera": [[1, 0], [0, 1]]}', "4x4", 2),
-        ('{"type": "camera_pose", "seq": 2, "T_world_camera": [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}', "t must be", 2),
-        ('{"type": "probe_pose", "seq": 3, "t": 0, "T_world_probe": [[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}', "proper rotation", 3),
-        ('{"type": "probe_pose", "seq": 3, "t": 0, "T_world_probe": [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,1,1]]}', "last row", 3),
+        (
+            '{"type": "camera_pose", "seq": 2, "T_world_camera": [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}',
+            "t must be",
+            2,
+        ),
+        (
+            '{"type": "probe_pose", "seq": 3, "t": 0, "T_world_probe": [[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}',
+            "proper rotation",
+            3,
+        ),
+        (
+            '{"type": "probe_pose", "seq": 3, "t": 0, "T_world_probe": [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,1,1]]}',
+            "last row",
+            3,
+        ),
         ('{"type": "capture_ready", "seq": 4, "capture_id": ""}', "non-empty string", 4),
         ('{"type": "hello", "seq": 1, "tracks": ["fpv", "fpv"]}', "distinct roles", 1),
         ('{"type": "hello", "seq": 1, "tracks": ["thermal"]}', "distinct roles", 1),
@@ -103,10 +115,16 @@ def test_the_heartbeat_goes_both_ways_and_is_acknowledged():
         ("[" * 50_000, "nested too deeply", None),
         ('{"type": "ack", "seq": ' + "9" * 5000 + "}", "too many digits", None),
         ('{"type": "camera_pose", "seq": 5, "t": 1' + "0" * 400 + ', "T_world_camera": []}', "t must be a finite", 5),
-        ('{"type": "probe_pose", "seq": 6, "t": 0, "T_world_probe": [[1' + "0" * 400 + ", 0, 0, 0]]}",
-         "4x4 matrix of numbers", 6),
-        ('{"type": "job_progress", "seq": 7, "job_id": "j", "stage": "s", "fraction": 1' + "0" * 400 + "}",
-         "fraction must be a finite", 7),
+        (
+            '{"type": "probe_pose", "seq": 6, "t": 0, "T_world_probe": [[1' + "0" * 400 + ", 0, 0, 0]]}",
+            "4x4 matrix of numbers",
+            6,
+        ),
+        (
+            '{"type": "job_progress", "seq": 7, "job_id": "j", "stage": "s", "fraction": 1' + "0" * 400 + "}",
+            "fraction must be a finite",
+            7,
+        ),
         ('{"type": ["ack"], "seq": 8}', "'type' must be a string naming the message type, got a JSON list", 8),
         ('{"type": ' + "[" * 900 + "]" * 900 + ', "seq": 9}', "got a JSON list", 9),
         ('{"type": "' + "x" * 1000 + '", "seq": 10}', r"unknown message type 'x{56}\.\.\.$", 10),
@@ -142,4 +160,8 @@ def test_documented_unity_conversion(rng):
                 decode(json.dumps({"type": msg, "seq": 1, "t": 0.0, key: (S @ M_U).tolist()}))
     # the documented check: a Unity camera at (0.3, 1.6, 0.2) looking along Unity +z
     T = S @ make_transform(np.eye(3), [0.3, 1.6, 0.2]) @ L_camera
-    assert np.allclose(T[:3, 3], [0.3, 0.2, 1.6]) and np.allclose(T[:3, 2], [0, 1, 0]) and np.allclose(T[:3, 1], [0, 0, -1])
+    assert (
+        np.allclose(T[:3, 3], [0.3, 0.2, 1.6])
+        and np.allclose(T[:3, 2], [0, 1, 0])
+        and np.allclose(T[:3, 1], [0, 0, -1])
+    )

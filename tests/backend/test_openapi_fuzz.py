@@ -4,8 +4,8 @@ Every operation the schema lists is called with generated data against a real uv
 server, with real tokens (the operator's, the session's headset and expert tokens) and,
 most of the time, real ids (a session with a capture and a registration), so that the calls
 reach the handlers and not only the token check; the rest keep their generated ids and meet
-the 404s (as do all schema-violating requests). Any undocumented status, body or header, any 5xx, any valid request refused with
-a status the schema does not explain, is a failure.
+the 404s (as do all schema-violating requests). Any undocumented status, body or header, any 5xx,
+any valid request refused with a status the schema does not explain, is a failure.
 
 Positive data may still get 400 or 422 where a rule is beyond JSON Schema: a capture .zip
 that is not a valid capture, an SDP offer that is not an offer, a probe pose that is not
@@ -85,14 +85,20 @@ class Live:
         self.url = self.server.url
         self.session = self.new_session()
         upload = {**bearer(self.session["headset_token"]), "content-type": "application/zip"}
-        r = httpx.post(f"{self.url}/api/sessions/{self.session['id']}/captures", headers=upload,
-                       content=capture_zip(base, np.random.default_rng(7)))  # fmt: skip
+        r = httpx.post(
+            f"{self.url}/api/sessions/{self.session['id']}/captures",
+            headers=upload,
+            content=capture_zip(base, np.random.default_rng(7)),
+        )
         assert r.status_code == 201, r.text
         self.capture_id = r.json()["capture_id"]
-        job = httpx.post(f"{self.url}/api/sessions/{self.session['id']}/registrations",
-                         headers=bearer(self.session["expert_token"])).json()  # fmt: skip
+        job = httpx.post(
+            f"{self.url}/api/sessions/{self.session['id']}/registrations", headers=bearer(self.session["expert_token"])
+        ).json()
         self.job_id = job["job_id"]
-        done = poll_until(lambda: (j := self.server.ctx.jobs.get(self.job_id)) and j.terminal and j, 30, "the registration")
+        done = poll_until(
+            lambda: (j := self.server.ctx.jobs.get(self.job_id)) and j.terminal and j, 30, "the registration"
+        )
         assert done.state == "done", done
         self.registration_id = done.result["registration_id"]
 
@@ -133,8 +139,13 @@ def _keep_generated(value: Any) -> bool:
 
 
 def _real_ids(live: Live, session: dict[str, Any]) -> dict[str, Any]:
-    return {"session_id": session["id"], "capture_id": live.capture_id, "registration_id": live.registration_id,
-            "job_id": live.job_id, "plane": "plax"}  # fmt: skip
+    return {
+        "session_id": session["id"],
+        "capture_id": live.capture_id,
+        "registration_id": live.registration_id,
+        "job_id": live.job_id,
+        "plane": "plax",
+    }
 
 
 def _token(method: str, path: str, session: dict[str, Any]) -> str:
@@ -167,5 +178,6 @@ def test_every_operation_conforms_to_the_schema(case, live):
     # (400, text/plain) before the app sees the request, which is HTTP's business, not the API's.
     for name in [n for n in (case.headers or {}) if n.lower() in _FRAMING_HEADERS]:
         del case.headers[name]
-    case.call_and_validate(base_url=live.url, headers={"Authorization": f"Bearer {_token(method, path, session)}"},
-                           timeout=30)  # fmt: skip
+    case.call_and_validate(
+        base_url=live.url, headers={"Authorization": f"Bearer {_token(method, path, session)}"}, timeout=30
+    )

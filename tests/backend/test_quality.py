@@ -29,8 +29,13 @@ from tests.backend.support import (
     write_result,
 )
 
-OK_QUALITY = {**LOW_CONFIDENCE_QUALITY, "ok": True, "reasons": [], "free_space_violation": 0.01,
-              "left_right_consistent": True}  # fmt: skip
+OK_QUALITY = {
+    **LOW_CONFIDENCE_QUALITY,
+    "ok": True,
+    "reasons": [],
+    "free_space_violation": 0.01,
+    "left_right_consistent": True,
+}
 
 
 @pytest.fixture
@@ -58,14 +63,19 @@ def srv(settings, stored):
 def _register(srv: LiveServer, stored: StoredResult, source, tmp_path, rng, session: dict | None = None):
     """A session (new unless given) with a capture and a finished registration copying ``source``."""
     s = session or httpx.post(f"{srv.url}/api/sessions").json()
-    r = httpx.post(f"{srv.url}/api/sessions/{s['id']}/captures", content=capture_zip(tmp_path, rng, name=f"capture-{len(list(tmp_path.glob('capture-*')))}.zip"),
-                   headers={**bearer(s["headset_token"]), "content-type": "application/zip"})  # fmt: skip
+    r = httpx.post(
+        f"{srv.url}/api/sessions/{s['id']}/captures",
+        content=capture_zip(tmp_path, rng, name=f"capture-{len(list(tmp_path.glob('capture-*')))}.zip"),
+        headers={**bearer(s["headset_token"]), "content-type": "application/zip"},
+    )
     assert r.status_code == 201, r.text
     stored.source = source
     r = httpx.post(f"{srv.url}/api/sessions/{s['id']}/registrations", headers=bearer(s["expert_token"]))
     assert r.status_code == 202, r.text
     deadline = time.monotonic() + 20
-    while (job := httpx.get(f"{srv.url}/api/jobs/{r.json()['job_id']}", headers=bearer(s["expert_token"])).json())["state"] in ("queued", "running"):
+    while (job := httpx.get(f"{srv.url}/api/jobs/{r.json()['job_id']}", headers=bearer(s["expert_token"])).json())[
+        "state"
+    ] in ("queued", "running"):
         assert time.monotonic() < deadline, job
         time.sleep(0.02)
     assert job["state"] == "done", job
@@ -73,8 +83,11 @@ def _register(srv: LiveServer, stored: StoredResult, source, tmp_path, rng, sess
 
 
 def _approve(srv: LiveServer, s: dict, plane: str, body: dict | None = None) -> httpx.Response:
-    return httpx.post(f"{srv.url}/api/sessions/{s['id']}/targets/{plane}/approve", json=body,
-                      headers={**bearer(s["expert_token"]), "X-PIPG-Client": "expert-page"})  # fmt: skip
+    return httpx.post(
+        f"{srv.url}/api/sessions/{s['id']}/targets/{plane}/approve",
+        json=body,
+        headers={**bearer(s["expert_token"]), "X-PIPG-Client": "expert-page"},
+    )
 
 
 def _targets(srv: LiveServer, s: dict, role: str = "expert") -> dict:
@@ -97,16 +110,28 @@ def test_the_quality_check_is_served_with_the_job_the_session_and_the_targets(sr
         doc = _targets(srv, s, role)
         assert doc["registration_id"] == job["result"]["registration_id"] and doc["quality"] == expected
     rid = job["result"]["registration_id"]
-    raw = httpx.get(f"{srv.url}/api/sessions/{s['id']}/registrations/{rid}/files/result.json", headers=bearer(s["expert_token"]))
+    raw = httpx.get(
+        f"{srv.url}/api/sessions/{s['id']}/registrations/{rid}/files/result.json", headers=bearer(s["expert_token"])
+    )
     assert raw.json()["quality"] == LOW_CONFIDENCE_QUALITY, "result.json is served as the pipeline wrote it"
     empty = httpx.post(f"{srv.url}/api/sessions").json()
-    assert _targets(srv, empty) == {"registration_id": None, "capture_id": None, "created_at": None, "quality": None,
-                                    "targets": []}  # fmt: skip
+    assert _targets(srv, empty) == {
+        "registration_id": None,
+        "capture_id": None,
+        "created_at": None,
+        "quality": None,
+        "targets": [],
+    }
 
 
 def test_a_low_confidence_target_is_not_approved_without_an_override(srv, stored, results, tmp_path, rng):
     s, _ = _register(srv, stored, results["low"], tmp_path, rng)
-    for body in (None, {}, {"override": False}, {"T_world_probe": make_transform(np.eye(3), RESULT_TARGETS["plax"]).tolist()}):
+    for body in (
+        None,
+        {},
+        {"override": False},
+        {"T_world_probe": make_transform(np.eye(3), RESULT_TARGETS["plax"]).tolist()},
+    ):
         r = _approve(srv, s, "plax", body)
         assert r.status_code == 409, (body, r.text)
         detail = r.json()["detail"]
@@ -116,8 +141,11 @@ def test_a_low_confidence_target_is_not_approved_without_an_override(srv, stored
     assert srv.ctx.storage.list_approvals(s["id"]) == []
     assert not any(e["action"] == "approve" for e in _audit(srv, s)), "a refusal decides nothing"
     # rejecting needs no override: it sends nothing to the patient
-    r = httpx.post(f"{srv.url}/api/sessions/{s['id']}/targets/psax/reject", json={"reason": "fit looks off"},
-                   headers=bearer(s["expert_token"]))  # fmt: skip
+    r = httpx.post(
+        f"{srv.url}/api/sessions/{s['id']}/targets/psax/reject",
+        json={"reason": "fit looks off"},
+        headers=bearer(s["expert_token"]),
+    )
     assert r.status_code == 200 and r.json()["changed"]
 
 
@@ -129,7 +157,11 @@ def test_an_override_with_a_reason_approves_and_is_audited_with_the_failed_check
     approval = r.json()["approval"]
     assert r.json()["created"] and approval["override"] is True and approval["override_reason"] == why.strip()
     plax = next(t for t in _targets(srv, s)["targets"] if t["plane"] == "plax")
-    assert plax["state"] == "approved" and plax["approval"]["override"] and plax["approval"]["override_reason"] == why.strip()
+    assert (
+        plax["state"] == "approved"
+        and plax["approval"]["override"]
+        and plax["approval"]["override_reason"] == why.strip()
+    )
     (entry,) = [e for e in _audit(srv, s) if e["action"] == "approve"]
     assert entry["plane"] == "plax" and entry["registration_id"] == job["result"]["registration_id"]
     d = entry["details"]
@@ -212,8 +244,11 @@ async def test_the_headset_is_told_that_an_approval_overrode_the_check(srv, stor
     await headset.connect()
     try:
         async with httpx.AsyncClient() as c:
-            r = await c.post(f"{srv.url}/api/sessions/{s['id']}/targets/plax/approve", headers=bearer(s["expert_token"]),
-                             json={"override": True, "override_reason": "checked at the bedside"})  # fmt: skip
+            r = await c.post(
+                f"{srv.url}/api/sessions/{s['id']}/targets/plax/approve",
+                headers=bearer(s["expert_token"]),
+                json={"override": True, "override_reason": "checked at the bedside"},
+            )
         assert r.status_code == 200 and r.json()["sent"] == 1
         _, msg = await headset.next_message("target_approved")
         assert msg.plane == "plax" and msg.override is True and msg.approval_id == r.json()["approval"]["approval_id"]

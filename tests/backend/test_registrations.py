@@ -6,6 +6,8 @@ real pipeline runs in test_flow.py.
 """
 
 import json
+import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,8 +31,12 @@ class CentroidResult:
         assert out.is_dir() and not any(out.iterdir()), "save() gets an empty, existing directory"
         centroid = self.capture.pointcloud.points.mean(axis=0).astype(float)
         T = make_transform(np.eye(3), centroid)
-        (out / "result.json").write_text(json.dumps({"body_model": "none", "posture": self.capture.posture_hint, "icp": {}}))
-        targets = self.targets_json or {"targets": [{"plane": "plax", "T_world_probe": T.tolist(), "position": centroid.tolist()}]}
+        (out / "result.json").write_text(
+            json.dumps({"body_model": "none", "posture": self.capture.posture_hint, "icp": {}})
+        )
+        targets = self.targets_json or {
+            "targets": [{"plane": "plax", "T_world_probe": T.tolist(), "position": centroid.tolist()}]
+        }
         (out / "targets.json").write_text(json.dumps(targets))
 
 
@@ -67,8 +73,11 @@ def _finished(url, job_id, token, timeout=10):
 def _session_with_capture(url, tmp_path, rng):
     s = httpx.post(f"{url}/api/sessions").json()
     body = capture_zip(tmp_path, rng, n_views=3)
-    r = httpx.post(f"{url}/api/sessions/{s['id']}/captures", content=body,
-                   headers={**bearer(s["headset_token"]), "content-type": "application/zip"})  # fmt: skip
+    r = httpx.post(
+        f"{url}/api/sessions/{s['id']}/captures",
+        content=body,
+        headers={**bearer(s["headset_token"]), "content-type": "application/zip"},
+    )
     return s, r.json()["capture_id"]
 
 
@@ -78,7 +87,9 @@ def test_registration_job_stores_result_and_targets(settings, tmp_path, rng):
         s, cid = _session_with_capture(srv.url, tmp_path, rng)
         r = httpx.post(f"{srv.url}/api/sessions/{s['id']}/registrations", headers=bearer(s["expert_token"]))
         assert r.status_code == 202 and r.json()["state"] in ("queued", "running")
-        assert r.json()["params"] == {"capture_id": cid, "mode": "full", "priors": "auto", "preset": "paper"}, "defaults"
+        assert r.json()["params"] == {"capture_id": cid, "mode": "full", "priors": "auto", "preset": "paper"}, (
+            "defaults"
+        )
         job = _finished(srv.url, r.json()["job_id"], s["headset_token"])
         assert job["state"] == "done", job
         rid = job["result"]["registration_id"]
@@ -89,7 +100,9 @@ def test_registration_job_stores_result_and_targets(settings, tmp_path, rng):
         (target,) = srv.ctx.storage.list_targets(rid)
         cap = load_capture(srv.ctx.storage.abspath(srv.ctx.storage.get_capture(cid).path))
         assert np.allclose(np.asarray(target.T_world_probe)[:3, 3], cap.pointcloud.points.mean(axis=0), atol=1e-6)
-        assert target.state == "proposed" and target.details["position"] == pytest.approx(np.asarray(target.T_world_probe)[:3, 3].tolist())
+        assert target.state == "proposed" and target.details["position"] == pytest.approx(
+            np.asarray(target.T_world_probe)[:3, 3].tolist()
+        )
         info = httpx.get(f"{srv.url}/api/sessions/{s['id']}", headers=bearer(s["expert_token"])).json()
         assert [x["id"] for x in info["registrations"]] == [rid]
         n_views, config = calls[-1]
@@ -130,6 +143,42 @@ def test_option_values_match_the_pipeline():
     assert set(registrations.PRIORS) == {"auto", *provider_names()}
 
 
+MALFORMED_TARGETS = [
+    {"targets": {"plane": "plax"}},
+    {"targets": [{"plane": 3, "T_world_probe": [[1, 0, 0, 0]] * 4}]},
+    {"targets": [{"plane": "plax", "T_world_probe": [[1, 0, 0, 0]] * 3}]},
+    {"planes": []},
+]
+
+
+def test_a_malformed_targets_json_is_refused_even_without_asserts(tmp_path):
+    """The check must hold under ``python -O``, which strips ``assert`` statements."""
+    for i, doc in enumerate(MALFORMED_TARGETS):
+        (tmp_path / str(i)).mkdir()
+        (tmp_path / str(i) / "targets.json").write_text(json.dumps(doc))
+    code = (
+        "import sys; from pathlib import Path\n"
+        "from backend.registrations import _targets\n"
+        "from pipeline.errors import PipgError\n"
+        "for d in sorted(Path(sys.argv[1]).iterdir()):\n"
+        "    try:\n"
+        "        print(d.name, 'accepted', _targets(d))\n"
+        "    except PipgError as e:\n"
+        "        print(d.name, 'refused', e)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-O", "-c", code, str(tmp_path)],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[2],
+        timeout=120,
+        check=True,
+    ).stdout
+    lines = out.splitlines()
+    refused = [line for line in lines if " refused the registration result has no valid targets.json" in line]
+    assert len(lines) == len(refused) == len(MALFORMED_TARGETS), out
+
+
 @pytest.mark.parametrize(
     "register, error",
     [(failing_register, "RuntimeError: optimizer diverged"), (broken_targets_register, "no valid targets.json")],
@@ -138,7 +187,11 @@ def test_failed_registration_stores_nothing(settings, tmp_path, rng, register, e
     srv = _serve(settings, register)
     try:
         s, cid = _session_with_capture(srv.url, tmp_path, rng)
-        r = httpx.post(f"{srv.url}/api/sessions/{s['id']}/registrations", json={"capture_id": cid}, headers=bearer(s["headset_token"]))
+        r = httpx.post(
+            f"{srv.url}/api/sessions/{s['id']}/registrations",
+            json={"capture_id": cid},
+            headers=bearer(s["headset_token"]),
+        )
         job = _finished(srv.url, r.json()["job_id"], s["headset_token"])
         assert job["state"] == "failed" and error in job["error"]
         assert srv.ctx.storage.list_registrations(s["id"]) == []
@@ -172,16 +225,30 @@ def test_the_audit_log_names_the_client_of_each_decision(settings, tmp_path, rng
         console = {**bearer(s["expert_token"]), "X-PIPG-Client": "viser-console"}
         r = httpx.post(f"{url}/registrations", headers=console)
         assert _finished(srv.url, r.json()["job_id"], s["expert_token"])["state"] == "done"
-        assert httpx.post(f"{url}/targets/plax/approve", headers={**bearer(s["expert_token"]), "X-PIPG-Client": "expert-page"}).status_code == 200
-        assert httpx.post(f"{url}/targets/plax/reject", headers=console, json={"reason": "rib shadow"}).status_code == 200
+        assert (
+            httpx.post(
+                f"{url}/targets/plax/approve", headers={**bearer(s["expert_token"]), "X-PIPG-Client": "expert-page"}
+            ).status_code
+            == 200
+        )
+        assert (
+            httpx.post(f"{url}/targets/plax/reject", headers=console, json={"reason": "rib shadow"}).status_code == 200
+        )
         assert httpx.post(f"{url}/targets/plax/approve", headers=bearer(s["expert_token"])).status_code == 200
         r = httpx.post(f"{url}/targets/plax/approve", headers={**bearer(s["expert_token"]), "X-PIPG-Client": "-x;rm"})
         assert r.status_code == 400 and "X-PIPG-Client must be 1 to 64 characters" in r.json()["detail"], r.text
         audit = httpx.get(f"{url}/audit", headers=bearer(s["expert_token"])).json()["entries"]
-        decisions = [(e["action"], e["actor"], e["details"].get("client")) for e in audit
-                     if e["action"] in ("registration_stored", "approve", "reject")]  # fmt: skip
-        assert decisions == [("registration_stored", "system", "viser-console"), ("approve", "expert", "expert-page"),
-                             ("reject", "expert", "viser-console"), ("approve", "expert", None)]  # fmt: skip
+        decisions = [
+            (e["action"], e["actor"], e["details"].get("client"))
+            for e in audit
+            if e["action"] in ("registration_stored", "approve", "reject")
+        ]
+        assert decisions == [
+            ("registration_stored", "system", "viser-console"),
+            ("approve", "expert", "expert-page"),
+            ("reject", "expert", "viser-console"),
+            ("approve", "expert", None),
+        ]
         assert next(e for e in audit if e["action"] == "registration_stored")["details"]["requested_by"] == "expert"
     finally:
         srv.stop()
@@ -194,8 +261,10 @@ def test_option_combinations_the_pipeline_refuses_get_422_when_requested(setting
         url = f"{srv.url}/api/sessions/{s['id']}/registrations"
         r = httpx.post(url, json={"mode": "rgb_only", "priors": "pointcloud"}, headers=bearer(s["expert_token"]))
         assert r.status_code == 422 and "cannot use priors 'pointcloud'" in r.json()["detail"][0]["msg"], r.text
-        for options, reason in (({"mode": "rgb_only"}, "has none; use mode full or icp_only"),
-                                ({"priors": "capture"}, "need a capture with priors")):  # fmt: skip
+        for options, reason in (
+            ({"mode": "rgb_only"}, "has none; use mode full or icp_only"),
+            ({"priors": "capture"}, "need a capture with priors"),
+        ):
             r = httpx.post(url, json=options, headers=bearer(s["expert_token"]))
             assert r.status_code == 422 and reason in r.json()["detail"], (options, r.text)
         assert srv.ctx.storage.list_jobs(s["id"]) == [], "nothing was queued to fail later"

@@ -15,8 +15,9 @@ def test_restart_keeps_sessions_captures_jobs_registrations_and_approvals(settin
     s = httpx.post(f"{srv.url}/api/sessions", json={"label": "ward 5"}).json()
     h, e = bearer(s["headset_token"]), bearer(s["expert_token"])
     body = capture_zip(tmp_path, rng)
-    cid = httpx.post(f"{srv.url}/api/sessions/{s['id']}/captures", content=body,
-                     headers={**h, "content-type": "application/zip"}).json()["capture_id"]  # fmt: skip
+    cid = httpx.post(
+        f"{srv.url}/api/sessions/{s['id']}/captures", content=body, headers={**h, "content-type": "application/zip"}
+    ).json()["capture_id"]
 
     done = srv.call(lambda: srv.ctx.jobs.submit(s["id"], "quick", lambda p: {"answer": 42}))
     started = threading.Event()
@@ -33,7 +34,9 @@ def test_restart_keeps_sessions_captures_jobs_registrations_and_approvals(settin
     staged = storage.staging_path()
     staged.mkdir()
     (staged / "targets.json").write_text("{}")
-    reg = storage.store_registration(s["id"], cid, None, staged, {}, [{"plane": "plax", "T_world_probe": np.eye(4).tolist()}])
+    reg = storage.store_registration(
+        s["id"], cid, None, staged, {}, [{"plane": "plax", "T_world_probe": np.eye(4).tolist()}]
+    )
     approval = storage.approve_target(reg.id, "plax", "expert").approval
     storage.mark_approval_acked(approval.id)
     while httpx.get(f"{srv.url}/api/jobs/{done.id}", headers=h).json()["state"] != "done":

@@ -24,7 +24,9 @@ OPERATOR = "op-secret"
 
 @pytest.fixture
 def operator_server(settings, tmp_path):
-    srv = LiveServer(settings.with_(operator_token=OPERATOR), register=StoredResult(write_result(tmp_path / "result"))).start()
+    srv = LiveServer(
+        settings.with_(operator_token=OPERATOR), register=StoredResult(write_result(tmp_path / "result"))
+    ).start()
     yield srv
     srv.stop()
 
@@ -36,8 +38,12 @@ def _deleted_session(srv: LiveServer, tmp_path, rng) -> tuple[dict, str]:
     ada = httpx.post(f"{url}/api/sessions/{s['id']}/tokens", json={"name": "Dr. Ada"}, headers=bearer(OPERATOR)).json()
     headers = {**bearer(ada["token"]), "X-PIPG-Client": "expert-page"}
     assert httpx.post(f"{url}/api/sessions/{s['id']}/targets/plax/approve", headers=headers).status_code == 200
-    assert httpx.post(f"{url}/api/sessions/{s['id']}/targets/psax/reject", json={"reason": "rib shadow"},
-                      headers=headers).status_code == 200  # fmt: skip
+    assert (
+        httpx.post(
+            f"{url}/api/sessions/{s['id']}/targets/psax/reject", json={"reason": "rib shadow"}, headers=headers
+        ).status_code
+        == 200
+    )
     assert httpx.delete(f"{url}/api/sessions/{s['id']}", headers=headers).status_code == 204
     return s, ada["token"]
 
@@ -49,7 +55,9 @@ def test_a_deleted_sessions_record_is_exported_and_its_data_is_gone(operator_ser
     for token in (s["expert_token"], s["headset_token"], ada):
         assert httpx.get(f"{url}/api/sessions/{sid}", headers=bearer(token)).status_code == 401
     storage = operator_server.ctx.storage
-    assert storage.get_session(sid) is None and storage.list_captures(sid) == [] and storage.list_registrations(sid) == []
+    assert (
+        storage.get_session(sid) is None and storage.list_captures(sid) == [] and storage.list_registrations(sid) == []
+    )
     assert storage.list_approvals(sid) == [] and storage.list_named_tokens(sid) == []
     assert not (tmp_path / "data" / "sessions" / sid).exists()
 
@@ -62,11 +70,22 @@ def test_a_deleted_sessions_record_is_exported_and_its_data_is_gone(operator_ser
     record = r.json()
     assert (record["format"], record["version"], record["session"]) == ("pipg-session-record", 1, listing[0])
     entries = record["entries"]
-    assert [e["action"] for e in entries] == ["session_created", "capture_uploaded", "registration_stored",
-                                              "token_issued", "approve", "reject", "session_deleted"]  # fmt: skip
+    assert [e["action"] for e in entries] == [
+        "session_created",
+        "capture_uploaded",
+        "registration_stored",
+        "token_issued",
+        "approve",
+        "reject",
+        "session_deleted",
+    ]
     approve = entries[4]
-    assert (approve["actor"], approve["actor_name"], approve["client"], approve["plane"]) == ("expert", "Dr. Ada",
-                                                                                           "expert-page", "plax")  # fmt: skip
+    assert (approve["actor"], approve["actor_name"], approve["client"], approve["plane"]) == (
+        "expert",
+        "Dr. Ada",
+        "expert-page",
+        "plax",
+    )
     assert len(approve["details"]["T_world_probe"]) == 4, "the approved pose stays on record"
     assert entries[5]["details"]["reason"] == "rib shadow"
     assert entries[-1]["details"]["created_at"] == record["session"]["created_at"]

@@ -113,14 +113,27 @@ async def test_a_ticket_opens_the_scene_and_the_relay_carries_viser_messages_bot
         labels = [m.get("label") for m in messages if m["type"] == "SetGuiPanelLabelMessage"]
         assert labels == ["PIPG"], f"not the console's viser: {[m['type'] for m in messages][:20]}"
         # Browser -> viser: the viewer's camera, as viser's client sends it.
-        camera = {"type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [0.25, -1.5, 2.0],
-                  "fov": 1.0, "near": 0.01, "far": 100.0, "image_height": 480, "image_width": 640,
-                  "look_at": [0.0, 0.0, 0.0], "up_direction": [0.0, 0.0, 1.0]}  # fmt: skip
+        camera = {
+            "type": "ViewerCameraMessage",
+            "wxyz": [1.0, 0.0, 0.0, 0.0],
+            "position": [0.25, -1.5, 2.0],
+            "fov": 1.0,
+            "near": 0.01,
+            "far": 100.0,
+            "image_height": 480,
+            "image_width": 640,
+            "look_at": [0.0, 0.0, 0.0],
+            "up_direction": [0.0, 0.0, 1.0],
+        }
         await ws.send(msgspec.msgpack.encode(camera))
         clients = await asyncio.to_thread(poll_until, lambda: console.viser.get_clients() or None, 10, "a viser client")
         (client,) = clients.values()
-        await asyncio.to_thread(poll_until, lambda: tuple(client.camera.position) == (0.25, -1.5, 2.0), 10,
-                                "the camera message to reach viser")  # fmt: skip
+        await asyncio.to_thread(
+            poll_until,
+            lambda: tuple(client.camera.position) == (0.25, -1.5, 2.0),
+            10,
+            "the camera message to reach viser",
+        )
     await asyncio.to_thread(poll_until, lambda: console.viser.get_clients() == {}, 10, "viser to see the client leave")
     code, reason = await refusal(url)
     assert code == 1008 and "already used" in reason
@@ -174,4 +187,3 @@ def listening_addresses(port: int) -> set[str]:
 def test_viser_listens_on_loopback_only(scene):
     _, console, _ = scene
     assert listening_addresses(console.port) == {"127.0.0.1"}
-

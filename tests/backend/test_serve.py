@@ -30,8 +30,11 @@ LAUNCH = (
 def test_arguments():
     p = argparse.ArgumentParser()
     serve.register(p.add_subparsers())
-    a = p.parse_args(["serve", "--port", "9000", "--data-dir", "/tmp/x", "--webrtc-loopback", "--ice-server", "stun:s:3478"])
-    assert (a.host, a.port, a.data_dir, a.webrtc_loopback, a.ice_server) == ("127.0.0.1", 9000, "/tmp/x", True, ["stun:s:3478"])
+    a = p.parse_args(
+        ["serve", "--port", "9000", "--data-dir", "/tmp/x", "--webrtc-loopback", "--ice-server", "stun:s:3478"]
+    )
+    expected = ("127.0.0.1", 9000, "/tmp/x", True, ["stun:s:3478"])
+    assert (a.host, a.port, a.data_dir, a.webrtc_loopback, a.ice_server) == expected
     assert p.parse_args(["serve"]).webrtc_loopback is None, "unset: the environment decides"
 
 
@@ -49,10 +52,24 @@ def _env() -> dict[str, str]:
 
 def _start(data_dir, port, *options: str):
     proc = subprocess.Popen(
-        [sys.executable, "-c", LAUNCH, "serve", "--port", str(port), "--data-dir", str(data_dir), "--webrtc-loopback",
-         *options],
-        cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-c",
+            LAUNCH,
+            "serve",
+            "--port",
+            str(port),
+            "--data-dir",
+            str(data_dir),
+            "--webrtc-loopback",
+            *options,
+        ],
+        cwd=REPO,
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.monotonic() + 30
     while True:
         try:
@@ -85,7 +102,9 @@ def test_serve_runs_and_a_restart_keeps_the_session(tmp_path):
     assert (tmp_path / "data" / "pipg.sqlite3").exists()
     proc = _start(tmp_path / "data", port)
     try:
-        r = httpx.get(f"http://127.0.0.1:{port}/api/sessions/{s['id']}", headers={"Authorization": f"Bearer {s['expert_token']}"})
+        r = httpx.get(
+            f"http://127.0.0.1:{port}/api/sessions/{s['id']}", headers={"Authorization": f"Bearer {s['expert_token']}"}
+        )
         assert r.status_code == 200 and r.json()["id"] == s["id"]
     finally:
         _stop(proc)
@@ -94,12 +113,20 @@ def test_serve_runs_and_a_restart_keeps_the_session(tmp_path):
 # --------------------------------------------------------------------------- exposure (issue 13, item 12)
 
 
-@pytest.mark.parametrize("host, token, insecure, refused", [
-    ("127.0.0.1", None, False, False), ("::1", None, False, False), ("localhost", None, False, False),
-    ("0.0.0.0", "op", False, False), ("0.0.0.0", None, True, False),
-    ("0.0.0.0", None, False, True), ("::", None, False, True), ("192.168.1.20", None, False, True),
-    ("bedside.local", None, False, True),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "host, token, insecure, refused",
+    [
+        ("127.0.0.1", None, False, False),
+        ("::1", None, False, False),
+        ("localhost", None, False, False),
+        ("0.0.0.0", "op", False, False),
+        ("0.0.0.0", None, True, False),
+        ("0.0.0.0", None, False, True),
+        ("::", None, False, True),
+        ("192.168.1.20", None, False, True),
+        ("bedside.local", None, False, True),
+    ],
+)
 def test_open_session_creation_is_allowed_only_on_loopback(host, token, insecure, refused):
     if refused:
         with pytest.raises(PipgError, match=f"refusing to serve {re.escape(host)} without an operator token"):
@@ -112,11 +139,31 @@ def test_open_session_creation_is_allowed_only_on_loopback(host, token, insecure
 def test_serve_on_a_non_loopback_address_without_a_token_refuses_to_start(tmp_path):
     # The real command line. A server that started would serve until the timeout; this one must exit by itself
     # (its time is mostly ``pipg``'s start-up: the check runs before the service is even imported).
-    r = subprocess.run([sys.executable, "-m", "backend.cli", "serve", "--host", "0.0.0.0", "--port", str(_free_port()),
-                        "--data-dir", str(tmp_path / "data")],
-                       check=False, cwd=REPO, env=_env(), capture_output=True, text=True, timeout=90)  # fmt: skip
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "backend.cli",
+            "serve",
+            "--host",
+            "0.0.0.0",
+            "--port",
+            str(_free_port()),
+            "--data-dir",
+            str(tmp_path / "data"),
+        ],
+        check=False,
+        cwd=REPO,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=90,
+    )
     assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
-    assert "error: refusing to serve 0.0.0.0 without an operator token" in r.stderr and "--insecure-open-sessions" in r.stderr
+    assert (
+        "error: refusing to serve 0.0.0.0 without an operator token" in r.stderr
+        and "--insecure-open-sessions" in r.stderr
+    )
     assert "Traceback" not in r.stderr and not (tmp_path / "data").exists(), "it stopped before touching anything"
 
 

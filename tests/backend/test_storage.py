@@ -15,7 +15,7 @@ from backend.storage import (
     StorageError,
 )
 from pipeline.geometry import NotRigidError, make_transform
-from pipeline.spec import JOB_STATES, TARGET_STATES
+from pipeline.spec import DECIDERS, JOB_STATES, SESSION_ROLES, TARGET_STATES
 
 POSE = make_transform(np.eye(3), [0.1, 0.2, 0.9])
 
@@ -31,8 +31,9 @@ def _staged_zip(s: Storage, content: bytes = b"zip") -> "Path":  # noqa: F821
 
 
 def _capture(s: Storage, sid: str):
-    return s.store_capture(sid, _staged_zip(s), sha256="0" * 64, n_views=2, n_points=10, n_priors=0,
-                           posture_hint=None, simulation=True)  # fmt: skip
+    return s.store_capture(
+        sid, _staged_zip(s), sha256="0" * 64, n_views=2, n_points=10, n_priors=0, posture_hint=None, simulation=True
+    )
 
 
 def _registration(s: Storage, sid: str, planes=("plax", "a4c")):
@@ -62,7 +63,9 @@ def test_database_is_wal_with_foreign_keys(tmp_path):
     reg = _registration(s, sid)
     approval = s.approve_target(reg.id, "plax", "expert").approval
     assert s.delete_session(sid, "expert") is True
-    assert s.get_capture(reg.capture_id) is None and s.list_targets(reg.id) == [] and s.get_approval(approval.id) is None
+    assert (
+        s.get_capture(reg.capture_id) is None and s.list_targets(reg.id) == [] and s.get_approval(approval.id) is None
+    )
     with pytest.raises(sqlite3.IntegrityError):
         s.create_job("no-such-session", "x")
     s.close()
@@ -97,7 +100,9 @@ def test_capture_row_failure_leaves_no_file(tmp_path):
     s = Storage(tmp_path)
     staged = _staged_zip(s)
     with pytest.raises(sqlite3.IntegrityError):  # no such session: the insert fails
-        s.store_capture("missing", staged, sha256="0", n_views=1, n_points=1, n_priors=0, posture_hint=None, simulation=False)
+        s.store_capture(
+            "missing", staged, sha256="0", n_views=1, n_points=1, n_priors=0, posture_hint=None, simulation=False
+        )
     assert not (tmp_path / "sessions" / "missing").exists()
     assert staged.exists(), "the staged file stays where it was, for the caller to delete"
 
@@ -108,7 +113,9 @@ def test_staging_outside_tmp_is_refused(tmp_path):
     outside = tmp_path / "x.zip"
     outside.write_bytes(b"x")
     with pytest.raises(StorageError, match="staging"):
-        s.store_capture(sid, outside, sha256="0", n_views=1, n_points=1, n_priors=0, posture_hint=None, simulation=False)
+        s.store_capture(
+            sid, outside, sha256="0", n_views=1, n_points=1, n_priors=0, posture_hint=None, simulation=False
+        )
     assert s.list_captures(sid) == []
 
 
@@ -292,7 +299,8 @@ def test_schema_version_mismatch_is_refused(tmp_path):
 
 
 def test_one_active_approval_per_plane_across_registrations(tmp_path):
-    """A newer registration's approval of a plane replaces the older one's: the headset never shows two poses for one plane."""
+    """A newer registration's approval of a plane replaces the older one's: the headset never shows two poses for
+    one plane."""
     s = Storage(tmp_path)
     sid = _session(s).id
     old, new = _registration(s, sid), _registration(s, sid)
@@ -470,24 +478,49 @@ def _schema_3_database(data_dir, headset: str, expert: str) -> dict:
     db.executescript(SCHEMA_3_DDL)
     with db:
         db.execute("INSERT INTO meta VALUES ('schema_version', '3')")
-        db.execute("INSERT INTO sessions VALUES ('s1', 100.0, 'bed 3', ?, ?)", (token_digest(headset), token_digest(expert)))
-        db.execute("INSERT INTO captures VALUES ('c1', 's1', 101.0, 'sessions/s1/captures/c1.zip', 3, ?, 2, 10, 0, "
-                   "'supine', 1)", ("0" * 64,))  # fmt: skip
-        db.execute("INSERT INTO registrations VALUES ('r1', 's1', 'c1', NULL, 102.0, 'sessions/s1/registrations/r1', '{}')")
+        db.execute(
+            "INSERT INTO sessions VALUES ('s1', 100.0, 'bed 3', ?, ?)", (token_digest(headset), token_digest(expert))
+        )
+        db.execute(
+            "INSERT INTO captures VALUES ('c1', 's1', 101.0, 'sessions/s1/captures/c1.zip', 3, ?, 2, 10, 0, "
+            "'supine', 1)",
+            ("0" * 64,),
+        )
+        db.execute(
+            "INSERT INTO registrations VALUES ('r1', 's1', 'c1', NULL, 102.0, 'sessions/s1/registrations/r1', '{}')"
+        )
         db.execute("INSERT INTO targets VALUES ('r1', 'plax', ?, 'approved', '{}', 103.0)", (pose,))
-        db.execute("INSERT INTO approvals VALUES ('a1', 's1', 'r1', 'plax', ?, 0, 'expert', 103.0, 104.0, NULL, NULL, "
-                   "NULL, NULL)", (pose,))  # fmt: skip
+        db.execute(
+            "INSERT INTO approvals VALUES ('a1', 's1', 'r1', 'plax', ?, 0, 'expert', 103.0, 104.0, NULL, NULL, "
+            "NULL, NULL)",
+            (pose,),
+        )
         entries = [
             (100.0, "operator", "session_created", None, None, {}),
             (101.0, "headset", "capture_uploaded", None, None, {"capture_id": "c1"}),
-            (102.0, "system", "registration_stored", None, "r1",
-             {"capture_id": "c1", "job_id": None, "targets": 1, "requested_by": "expert", "client": "viser-console"}),
-            (103.0, "expert", "approve", "plax", "r1", {"approval_id": "a1", "adjusted": False, "client": "expert-page"}),
+            (
+                102.0,
+                "system",
+                "registration_stored",
+                None,
+                "r1",
+                {"capture_id": "c1", "job_id": None, "targets": 1, "requested_by": "expert", "client": "viser-console"},
+            ),
+            (
+                103.0,
+                "expert",
+                "approve",
+                "plax",
+                "r1",
+                {"approval_id": "a1", "adjusted": False, "client": "expert-page"},
+            ),
             (104.0, "headset", "approval_acked", "plax", "r1", {"approval_id": "a1"}),
-        ]  # fmt: skip
-        db.executemany("INSERT INTO audit (time, session_id, actor, action, plane, registration_id, details) "
-                       "VALUES (?, 's1', ?, ?, ?, ?, ?)",
-                       [(t, actor, action, plane, rid, json.dumps(d)) for t, actor, action, plane, rid, d in entries])  # fmt: skip
+        ]
+        db.executemany(
+            "INSERT INTO audit (time, session_id, actor, action, plane, registration_id, details) "
+            "VALUES (?, 's1', ?, ?, ?, ?, ?)",
+            [(t, actor, action, plane, rid, json.dumps(d)) for t, actor, action, plane, rid, d in entries],
+        )
     db.close()
     return {"entries": entries}
 
@@ -498,19 +531,25 @@ def test_a_schema_3_database_is_migrated_keeping_its_sessions_and_audit(tmp_path
     s = Storage.open(tmp_path)
     assert _on_disk(tmp_path, "SELECT value FROM meta WHERE key='schema_version'") == "4" == str(SCHEMA_VERSION)
     assert s.get_session("s1").label == "bed 3" and s.get_session("s1").created_at == 100.0
-    assert s.find_token(token_digest(headset)) == ("s1", "headset") and s.find_token(token_digest(expert)) == ("s1", "expert")
-    assert [c.id for c in s.list_captures("s1")] == ["c1"] and s.abspath(s.get_capture("c1").path).read_bytes() == b"zip"
+    assert s.find_token(token_digest(headset)) == ("s1", "headset")
+    assert s.find_token(token_digest(expert)) == ("s1", "expert")
+    assert [c.id for c in s.list_captures("s1")] == ["c1"]
+    assert s.abspath(s.get_capture("c1").path).read_bytes() == b"zip"
     assert s.get_registration("r1") is not None and (s.abspath("sessions/s1/registrations/r1") / "result.json").exists()
     a = s.get_approval("a1")
     assert a.active and a.acked_at == 104.0 and a.decided_by == "expert" and not a.override
     audit = s.list_audit("s1")
     assert [(e.time, e.actor, e.action, e.plane, e.registration_id, dict(e.details)) for e in audit] == old["entries"]
-    assert [e.actor_name for e in audit] == [e.actor for e in audit], "old entries: the session's own tokens, named by role"
+    assert [e.actor_name for e in audit] == [e.actor for e in audit], (
+        "old entries: the session's own tokens, named by role"
+    )
     assert [e.client for e in audit] == [None, None, "viser-console", "expert-page", None]
 
     # The migrated store does what a new one does, and a reopening migrates nothing twice.
     s.issue_token("s1", token_digest("ada"), "expert", "Dr. Ada", "expert")
-    s.approve_target("r1", "plax", Actor("expert", "Dr. Ada", "expert-page"), make_transform(np.eye(3), [0.1, 0.21, 0.9]))
+    s.approve_target(
+        "r1", "plax", Actor("expert", "Dr. Ada", "expert-page"), make_transform(np.eye(3), [0.1, 0.21, 0.9])
+    )
     s.close()
     s = Storage.open(tmp_path)
     assert s.find_token(token_digest("ada")) == ("s1", "expert")
@@ -518,9 +557,14 @@ def test_a_schema_3_database_is_migrated_keeping_its_sessions_and_audit(tmp_path
     tomb = s.get_deleted_session("s1")
     assert (tomb.label, tomb.created_at, tomb.deleted_by.name) == ("bed 3", 100.0, "Dr. Ada")
     audit = s.list_audit("s1")
-    assert [(e.time, e.actor, e.action) for e in audit[:5]] == [(t, actor, action) for t, actor, action, *_ in old["entries"]]
-    assert [(e.action, e.actor_name) for e in audit[5:]] == [("token_issued", "expert"), ("approve", "Dr. Ada"),
-                                                             ("session_deleted", "Dr. Ada")]  # fmt: skip
+    assert [(e.time, e.actor, e.action) for e in audit[:5]] == [
+        (t, actor, action) for t, actor, action, *_ in old["entries"]
+    ]
+    assert [(e.action, e.actor_name) for e in audit[5:]] == [
+        ("token_issued", "expert"),
+        ("approve", "Dr. Ada"),
+        ("session_deleted", "Dr. Ada"),
+    ]
 
 
 def _check_list(db: sqlite3.Connection, table: str, column: str) -> tuple[str, ...]:
@@ -541,6 +585,8 @@ def test_the_databases_state_constraints_are_the_specs(tmp_path, made_by):
     try:
         assert _check_list(db, "jobs", "state") == JOB_STATES
         assert _check_list(db, "targets", "state") == TARGET_STATES
+        assert _check_list(db, "approvals", "decided_by") == DECIDERS
+        assert _check_list(db, "tokens", "role") == SESSION_ROLES
         db.execute("INSERT INTO sessions VALUES ('s', 0, NULL, 'h', 'e')")
         insert = "INSERT INTO jobs (id, session_id, kind, state, created_at, updated_at) VALUES (?, 's', 'k', ?, 0, 0)"
         for state in JOB_STATES:

@@ -36,9 +36,11 @@ def _start_upload(url: str, session: dict, declared: int = 100_000, first: bytes
     """An upload that sends its headers and ``first`` bytes of a ``declared``-byte body, then nothing."""
     u = urlsplit(url)
     sock = socket.create_connection((u.hostname, u.port), timeout=10)
-    head = (f"POST /api/sessions/{session['id']}/captures HTTP/1.1\r\nHost: {u.netloc}\r\n"
-            f"Authorization: Bearer {session['headset_token']}\r\nContent-Type: application/zip\r\n"
-            f"Content-Length: {declared}\r\n\r\n")  # fmt: skip
+    head = (
+        f"POST /api/sessions/{session['id']}/captures HTTP/1.1\r\nHost: {u.netloc}\r\n"
+        f"Authorization: Bearer {session['headset_token']}\r\nContent-Type: application/zip\r\n"
+        f"Content-Length: {declared}\r\n\r\n"
+    )
     sock.sendall(head.encode() + first)
     return sock
 
@@ -87,8 +89,11 @@ def test_uploads_over_the_cap_get_503_at_once_and_the_slots_come_back(upload_ser
         assert _read_response(sock)[0] == 408
         sock.close()
     assert slots.active == 0
-    r = httpx.post(f"{upload_server.url}/api/sessions/{session['id']}/captures", content=capture_zip(tmp_path, rng),
-                   headers={**bearer(session["headset_token"]), "content-type": "application/zip"})  # fmt: skip
+    r = httpx.post(
+        f"{upload_server.url}/api/sessions/{session['id']}/captures",
+        content=capture_zip(tmp_path, rng),
+        headers={**bearer(session["headset_token"]), "content-type": "application/zip"},
+    )
     assert r.status_code == 201, r.text
 
 

@@ -52,8 +52,14 @@ async def _ainfo(server, session):
 
 
 def _headset(server, session, tracks=None, **kw):
-    return HeadsetClient(server.url, session["id"], session["headset_token"], headset_tracks() if tracks is None else tracks,
-                         loopback=True, **kw)  # fmt: skip
+    return HeadsetClient(
+        server.url,
+        session["id"],
+        session["headset_token"],
+        headset_tracks() if tracks is None else tracks,
+        loopback=True,
+        **kw,
+    )
 
 
 async def _video_frames(server, session, n: int, roles=("fpv", "ultrasound"), timeout=15.0):
@@ -118,8 +124,11 @@ async def test_data_channel_poses_acks_and_errors(server, session, tmp_path, rng
         # headset -> backend: capture_ready is acked for a capture of this session ...
         body = capture_zip(tmp_path, rng)
         async with httpx.AsyncClient() as c:
-            r = await c.post(f"{server.url}/api/sessions/{session['id']}/captures", content=body,
-                             headers={**bearer(session["headset_token"]), "content-type": "application/zip"})  # fmt: skip
+            r = await c.post(
+                f"{server.url}/api/sessions/{session['id']}/captures",
+                content=body,
+                headers={**bearer(session["headset_token"]), "content-type": "application/zip"},
+            )
         await headset.channel.request(CaptureReady(r.json()["capture_id"]), timeout=5)
         # ... and refused with an error (no ack) for an unknown one
         seq = headset.channel.send(CaptureReady("not-a-capture"))
@@ -131,7 +140,9 @@ async def test_data_channel_poses_acks_and_errors(server, session, tmp_path, rng
         _, err = await headset.next_message("error")
         assert err.ref is None and "not valid JSON" in err.message
         bad = np.diag([1.0, 1.0, -1.0, 1.0])  # a left-handed matrix, e.g. unconverted Unity
-        headset.channel._dc.send(json.dumps({"type": "camera_pose", "seq": 99, "t": 1.0, "T_world_camera": bad.tolist()}))
+        headset.channel._dc.send(
+            json.dumps({"type": "camera_pose", "seq": 99, "t": 1.0, "T_world_camera": bad.tolist()})
+        )
         _, err = await headset.next_message("error")
         assert err.ref == 99 and "proper rotation" in err.message
         headset.channel._dc.send(json.dumps({"type": "target_approved", "seq": 100}))
@@ -157,6 +168,7 @@ async def test_job_progress_goes_to_the_headset(server, session):
     headset = _headset(server, session)
     await headset.connect()
     try:
+
         def job(progress):
             progress("segment", 0.5)
             progress("fit", 0.9)
@@ -203,11 +215,16 @@ async def test_track_roles_from_hello(server, session):
     try:
         info = await _video_frames(server, session, 5)
         assert info["headset"]["tracks"] == ["ultrasound", "fpv"]
-        assert (info["video"]["fpv"]["width"], info["video"]["ultrasound"]["width"]) == (FPV["width"], ULTRASOUND["width"])
+        assert (info["video"]["fpv"]["width"], info["video"]["ultrasound"]["width"]) == (
+            FPV["width"],
+            ULTRASOUND["width"],
+        )
         await expert.connect()
         c = expert.consumers["fpv"]
         await wait_until(lambda: c.frames >= 3, 15, what="relayed fpv frames")
-        assert c.latest_image().shape[1] == FPV["width"], "the expert's first m-line is fpv whatever the headset's order"
+        assert c.latest_image().shape[1] == FPV["width"], (
+            "the expert's first m-line is fpv whatever the headset's order"
+        )
     finally:
         await expert.close()
         await headset.close()
@@ -253,10 +270,14 @@ async def test_unusable_offers_are_refused_with_reasons(server, session):
             ({"sdp": await offer(audio=True), "type": "offer"}, "must not contain audio"),
             ({"sdp": await offer(channel=False), "type": "offer"}, "no data channel"),
             ({"sdp": _offer_from(await offer(), drop_candidates=True), "type": "offer"}, "no ICE candidates"),
-            ({"sdp": _offer_from(await offer(), codec="H265"), "type": "offer"},
-             "no supported video codec in the offer; offer VP8 or H.264"),
-            ({"sdp": _offer_from(await offer(), drop=("a=setup",)), "type": "offer"},
-             "media section 0 (video) has no 'a=setup' attribute"),
+            (
+                {"sdp": _offer_from(await offer(), codec="H265"), "type": "offer"},
+                "no supported video codec in the offer; offer VP8 or H.264",
+            ),
+            (
+                {"sdp": _offer_from(await offer(), drop=("a=setup",)), "type": "offer"},
+                "media section 0 (video) has no 'a=setup' attribute",
+            ),
             ({"sdp": _offer_from(await offer(), drop=("a=fingerprint",)), "type": "offer"}, "has no DTLS fingerprint"),
             ({"sdp": "v=0 garbage", "type": "offer"}, "cannot be parsed"),
             ({"sdp": await offer(), "type": "answer"}, "expected an SDP offer"),
@@ -264,11 +285,17 @@ async def test_unusable_offers_are_refused_with_reasons(server, session):
         for body, reason in cases:
             r = await c.post(f"{url}/headset", json=body, headers=h)
             assert r.status_code == 400 and reason in r.json()["detail"], (reason, r.text)
-        r = await c.post(f"{url}/expert", json={"sdp": await offer(channel=False), "type": "offer"}, headers=bearer(session["expert_token"]))
+        r = await c.post(
+            f"{url}/expert",
+            json={"sdp": await offer(channel=False), "type": "offer"},
+            headers=bearer(session["expert_token"]),
+        )
         assert r.status_code == 409 and "no headset is connected" in r.json()["detail"]
     assert server.ctx.hub.peers() == [], "refused offers leave no peer behind"
     with pytest.raises(SignallingError) as e:
-        await HeadsetClient(server.url, session["id"], session["expert_token"], headset_tracks(), loopback=True).connect()
+        await HeadsetClient(
+            server.url, session["id"], session["expert_token"], headset_tracks(), loopback=True
+        ).connect()
     assert e.value.status == 403
 
 
@@ -286,16 +313,20 @@ async def test_closing_peers_leaks_no_tasks(server, session):
         await _video_frames(server, session, 3)
         expert = ExpertClient(server.url, session["id"], session["expert_token"], loopback=True)
         await expert.connect()
-        await wait_until(lambda: all(c.frames >= 3 for c in expert.consumers.values()), 15, what="relayed frames")
+        await wait_until(lambda e=expert: all(c.frames >= 3 for c in e.consumers.values()), 15, what="relayed frames")
         assert server.server_tasks() > baseline_server
         if round_ == 0:  # the clients hang up
             await expert.close()
             await headset.close()
         else:  # the server ends the session while both are connected
             async with httpx.AsyncClient() as c:
-                r = await c.delete(f"{server.url}/api/sessions/{session['id']}", headers=bearer(session["expert_token"]))
+                r = await c.delete(
+                    f"{server.url}/api/sessions/{session['id']}", headers=bearer(session["expert_token"])
+                )
                 assert r.status_code == 204
-            await wait_until(lambda: headset.pc.connectionState in ("closed", "failed"), 15, what="the headset to notice")
+            await wait_until(
+                lambda h=headset: h.pc.connectionState in ("closed", "failed"), 15, what="the headset to notice"
+            )
             await expert.close()
             await headset.close()
         await wait_until(lambda: server.ctx.hub.peers() == [], 15, what="the server to drop its peers")
@@ -328,8 +359,11 @@ async def test_an_unusable_offer_leaves_the_working_link_alone(server, session):
     try:
         sdp = _offer_from(headset.pc.localDescription.sdp, codec="H265")
         async with httpx.AsyncClient() as c:
-            r = await c.post(f"{server.url}/api/sessions/{session['id']}/webrtc/headset", json={"sdp": sdp, "type": "offer"},
-                             headers=bearer(session["headset_token"]))  # fmt: skip
+            r = await c.post(
+                f"{server.url}/api/sessions/{session['id']}/webrtc/headset",
+                json={"sdp": sdp, "type": "offer"},
+                headers=bearer(session["headset_token"]),
+            )
         assert r.status_code == 400 and "(video track 0 offers: H265)" in r.json()["detail"], r.text
         assert server.ctx.hub.headset(session["id"]) is link and not link.closed, "the refused offer replaced nothing"
     finally:
@@ -404,8 +438,11 @@ async def test_a_peer_that_never_connects_is_closed(settings):
         with loopback_candidates():
             await pc.setLocalDescription(await pc.createOffer())
         async with httpx.AsyncClient() as c:
-            r = await c.post(f"{srv.url}/api/sessions/{session['id']}/webrtc/headset",
-                             json={"sdp": pc.localDescription.sdp, "type": "offer"}, headers=bearer(session["headset_token"]))  # fmt: skip
+            r = await c.post(
+                f"{srv.url}/api/sessions/{session['id']}/webrtc/headset",
+                json={"sdp": pc.localDescription.sdp, "type": "offer"},
+                headers=bearer(session["headset_token"]),
+            )
         assert r.status_code == 200
         await pc.close()  # gone before applying the answer
         link = srv.ctx.hub.headset(session["id"])
@@ -444,7 +481,10 @@ async def test_track_roles_from_msid(server, session):
         assert "a=msid:" in headset.pc.localDescription.sdp and " ultrasound\r\n" in headset.pc.localDescription.sdp
         assert headset.answer["tracks"] == ["ultrasound", "fpv"]
         info = await _video_frames(server, session, 3)
-        assert info["video"]["fpv"]["width"] == FPV["width"] and info["video"]["ultrasound"]["width"] == ULTRASOUND["width"]
+        assert (
+            info["video"]["fpv"]["width"] == FPV["width"]
+            and info["video"]["ultrasound"]["width"] == ULTRASOUND["width"]
+        )
     finally:
         await headset.close()
 
@@ -470,8 +510,16 @@ async def test_malformed_messages_leave_the_link_up(server, session, caplog):
                 headset.channel._dc.send(text)
             errors = [(await headset.next_message("error", timeout=5))[1] for _ in bad]
         assert [e.ref for e in errors] == [None, None, 7, 8, None]
-        for err, why in zip(errors, [f"at most {MAX_MESSAGE_BYTES} bytes", "nested too deeply", "t must be a finite number",
-                                     "'type' must be a string", "UTF-8"]):  # fmt: skip
+        for err, why in zip(
+            errors,
+            [
+                f"at most {MAX_MESSAGE_BYTES} bytes",
+                "nested too deeply",
+                "t must be a finite number",
+                "'type' must be a string",
+                "UTF-8",
+            ],
+        ):
             assert why in err.message, (why, err.message)
         refused = [r for r in caplog.records if r.name == "backend.webrtc.channel" and "refused" in r.getMessage()]
         assert len(refused) == len(bad) and all(r.exc_info is None and len(r.getMessage()) < 400 for r in refused)
@@ -500,8 +548,11 @@ async def test_an_expert_offer_while_the_headset_is_still_connecting_gets_409(se
         with loopback_candidates():
             await pc.setLocalDescription(await pc.createOffer())
         async with httpx.AsyncClient() as c:
-            r = await c.post(f"{server.url}/api/sessions/{session['id']}/webrtc/headset",
-                             json={"sdp": pc.localDescription.sdp, "type": "offer"}, headers=bearer(session["headset_token"]))  # fmt: skip
+            r = await c.post(
+                f"{server.url}/api/sessions/{session['id']}/webrtc/headset",
+                json={"sdp": pc.localDescription.sdp, "type": "offer"},
+                headers=bearer(session["headset_token"]),
+            )
         assert r.status_code == 200, r.text
         link = server.ctx.hub.headset(session["id"])
         await wait_until(lambda: link.state == "connecting", 5, what="the link to be connecting")
@@ -518,8 +569,10 @@ async def test_an_expert_offer_while_the_headset_is_still_connecting_gets_409(se
 def quick_heartbeat(settings, tmp_path):
     """A server whose heartbeat is five times faster than the default (0.2 s pings, lost after 1 s of silence),
     and whose registrations copy a stored result (targets to approve without running the pipeline)."""
-    srv = LiveServer(settings.with_(heartbeat_interval_s=0.2, heartbeat_timeout_s=1.0),
-                     register=StoredResult(write_result(tmp_path / "result"))).start()  # fmt: skip
+    srv = LiveServer(
+        settings.with_(heartbeat_interval_s=0.2, heartbeat_timeout_s=1.0),
+        register=StoredResult(write_result(tmp_path / "result")),
+    ).start()
     yield srv
     srv.stop()
 
@@ -546,7 +599,9 @@ async def test_a_dead_headset_is_seen_lost_at_once_and_approvals_wait_for_it(qui
 
         # an approval made now is queued, not sent into the dead link ...
         async with httpx.AsyncClient() as c:
-            r = await c.post(f"{srv.url}/api/sessions/{s['id']}/targets/plax/approve", headers=bearer(s["expert_token"]))
+            r = await c.post(
+                f"{srv.url}/api/sessions/{s['id']}/targets/plax/approve", headers=bearer(s["expert_token"])
+            )
         assert r.status_code == 200 and r.json()["sent"] == 0, r.text
         approval_id = r.json()["approval"]["approval_id"]
 

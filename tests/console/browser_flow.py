@@ -50,8 +50,15 @@ CHROMIUM_ARGS = [
 PERMISSIONS = ["camera", "microphone"]
 URL_RE = re.compile(r"(http://\S+/\?session=\S+)")
 #: Every scene node the expert must see (besides one probe per target).
-REQUIRED_NODES = ("/body/mesh", "/skeleton/sternum", "/skeleton/ribs", "/skeleton/clavicles", "/skeleton/spine",
-                  "/landmarks/points", "/capture/pointcloud/points")  # fmt: skip
+REQUIRED_NODES = (
+    "/body/mesh",
+    "/skeleton/sternum",
+    "/skeleton/ribs",
+    "/skeleton/clavicles",
+    "/skeleton/spine",
+    "/landmarks/points",
+    "/capture/pointcloud/points",
+)
 APPROVED_RGB = [46, 170, 85]  # console.palette.STATE_COLORS["approved"]
 
 
@@ -73,8 +80,15 @@ class Demo:
 
     def __init__(self, args: list[str]):
         self.t0 = time.perf_counter()
-        self.proc = subprocess.Popen(demo_command(args), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True, bufsize=1, env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
+        self.proc = subprocess.Popen(
+            demo_command(args),
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            bufsize=1,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
         self.lines: list[str] = []
         self.q: queue.Queue[str | None] = queue.Queue()
         threading.Thread(target=self._read, daemon=True).start()
@@ -123,6 +137,22 @@ def wait_for(page_or_frame, expression: str, timeout: float, what: str):
     return page_or_frame.evaluate(expression)
 
 
+def scene_frame(page, session: str, timeout: float):
+    """The page's embedded viser client: the iframe the service's scene proxy serves for ``session``.
+
+    Polled through ``page.wait_for_timeout``, which lets playwright take in the frame's navigation.
+    """
+    path = f"/api/sessions/{session}/scene/client/"
+    deadline = time.monotonic() + timeout
+    while (frame := next((f for f in page.frames if urlsplit(f.url).path == path), None)) is None:
+        if time.monotonic() > deadline:
+            raise Failure(
+                f"no scene iframe served by the service within {timeout:.0f} s among {[f.url for f in page.frames]}"
+            )
+        page.wait_for_timeout(100)
+    return frame
+
+
 def frames(page) -> dict:
     return page.evaluate("({fpv: window.pipg.video.fpv.frames, ultrasound: window.pipg.video.ultrasound.frames})")
 
@@ -152,7 +182,9 @@ def run(screenshot: Path) -> dict:
             if "plax" not in planes:
                 raise Failure(f"no plax target: {planes}")
             # 2. Both videos play: decoded frames advance.
-            wait_for(page, "window.pipg.video.fpv.frames > 5 && window.pipg.video.ultrasound.frames > 5", 120, "video frames")
+            wait_for(
+                page, "window.pipg.video.fpv.frames > 5 && window.pipg.video.ultrasound.frames > 5", 120, "video frames"
+            )
             # Frames advance: each counter grows by 10 more (within a minute: a loaded machine may stall
             # the software-rendered page for seconds, and the player then catches up in a burst, so
             # the rate is measured later, once the scene is loaded).
@@ -166,22 +198,26 @@ def run(screenshot: Path) -> dict:
             )
             # 3. The viser scene (in its iframe, through the service's proxy) holds body, skeleton and targets.
             session = parse_qs(urlsplit(url).query)["session"][0]
-            viser = next((f for f in page.frames if urlsplit(f.url).path == f"/api/sessions/{session}/scene/client/"), None)
-            if viser is None:
-                raise Failure(f"no scene iframe served by the service among {[f.url for f in page.frames]}")
+            viser = scene_frame(page, session, 30)
             scene_ws = parse_qs(urlsplit(viser.url).query)["websocket"][0]
             if urlsplit(scene_ws).netloc != urlsplit(url).netloc or "ticket=pipgscene_" not in scene_ws:
                 raise Failure(f"the scene's websocket is not the service's, with a ticket: {scene_ws}")
             need = json.dumps([*REQUIRED_NODES, *(f"/targets/{p}/transducer" for p in planes)])
-            wait_for(viser, f"window.__viserSceneTree && {need}.every(n => window.__viserSceneTree.getState()[n])", 180,
-                     "the scene's nodes")  # fmt: skip
+            wait_for(
+                viser,
+                f"window.__viserSceneTree && {need}.every(n => window.__viserSceneTree.getState()[n])",
+                180,
+                "the scene's nodes",
+            )
             out["scene_ready_s"] = round(time.perf_counter() - t, 1)
             # Steady-state frame rates once the page is idle, and what the backend receives.
             f0, t0 = frames(page), time.perf_counter()
             time.sleep(5)
             f1, t1 = frames(page), time.perf_counter()
             out["video_fps_steady"] = {k: round((f1[k] - f0[k]) / (t1 - t0), 1) for k in f0}
-            out["backend_fps"] = page.evaluate("Object.fromEntries(Object.entries(window.pipg.session.video || {}).map(([k, v]) => [k, v.fps]))")
+            out["backend_fps"] = page.evaluate(
+                "Object.fromEntries(Object.entries(window.pipg.session.video || {}).map(([k, v]) => [k, v.fps]))"
+            )
             out["scene_nodes"] = viser.evaluate("Object.keys(window.__viserSceneTree.getState()).length")
             # Software WebGL draws a warning over the scene; a GPU browser never shows it.
             viser.evaluate("document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())")
@@ -190,11 +226,23 @@ def run(screenshot: Path) -> dict:
             page.click("button[data-action=approve][data-plane=plax]")
             demo.wait_line(r"headset \| APPROVED plax", 60)
             out["approve_to_headset_s"] = round(time.perf_counter() - t_click, 2)
-            wait_for(page, "window.pipg.targets.some(t => t.plane === 'plax' && t.state === 'approved' && t.approval && t.approval.acked_at)",
-                     60, "plax approved and acknowledged on the page")  # fmt: skip
+            wait_for(
+                page,
+                "window.pipg.targets.some(t => t.plane === 'plax' && t.state === 'approved'"
+                " && t.approval && t.approval.acked_at)",
+                60,
+                "plax approved and acknowledged on the page",
+            )
             color = "JSON.stringify(window.__viserSceneTree.getState()['/targets/plax/transducer'].message.props.color)"
-            wait_for(viser, f"{color} === '{json.dumps(APPROVED_RGB, separators=(',', ':'))}'", 60, "a green plax probe in the scene")
-            wait_for(page, "document.querySelector('#audit li[data-action=approval_acked]') !== null", 30, "the audit entry")
+            wait_for(
+                viser,
+                f"{color} === '{json.dumps(APPROVED_RGB, separators=(',', ':'))}'",
+                60,
+                "a green plax probe in the scene",
+            )
+            wait_for(
+                page, "document.querySelector('#audit li[data-action=approval_acked]') !== null", 30, "the audit entry"
+            )
             time.sleep(2)  # let the software renderer draw the new colour
             screenshot.parent.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(screenshot))

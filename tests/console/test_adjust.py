@@ -69,7 +69,9 @@ def test_sliding_keeps_the_probe_on_the_skin_with_its_tilt_and_offset(ball):
         g[:3, 3] += adj.T_world_skin[:3, :2] @ rng.uniform(-0.04, 0.04, 2) + rng.uniform(-0.05, 0.05) * n0
         T, skin = adj.snap(g)
         radial = (skin[:3, 3] - CENTRE) / np.linalg.norm(skin[:3, 3] - CENTRE)
-        assert np.linalg.norm(skin[:3, 3] - CENTRE) == pytest.approx(RADIUS, abs=2e-4), "the skin frame sits on the skin"
+        assert np.linalg.norm(skin[:3, 3] - CENTRE) == pytest.approx(RADIUS, abs=2e-4), (
+            "the skin frame sits on the skin"
+        )
         # (the facets of the ball tilt the footprint-averaged normal by up to ~1°)
         assert angle(skin[:3, 2], -radial) < 1.0, "its +z is the inward normal"
         assert angle(T[:3, 2], -radial) == pytest.approx(30, abs=1.0), "the beam keeps its tilt to the normal"
@@ -132,7 +134,9 @@ def test_adjusting_a_real_target_keeps_it_on_the_fitted_skin(registration):
         T, skin = adj.snap(g)
         _, dist = surface.closest(skin[:3, 3][None])
         assert dist[0] < 1e-6, f"{target.plane}: the contact point is on the skin"
-        assert angle(T[:3, 2], skin[:3, 2]) == pytest.approx(tilt0, abs=1e-6), f"{target.plane}: same tilt to the normal"
+        assert angle(T[:3, 2], skin[:3, 2]) == pytest.approx(tilt0, abs=1e-6), (
+            f"{target.plane}: same tilt to the normal"
+        )
         _, depth0 = surface.closest(target.T_world_probe[:3, 3][None])
         _, depth = surface.closest(T[:3, 3][None])
         assert depth[0] == pytest.approx(depth0[0], abs=1e-3), f"{target.plane}: pressed in as deep as the proposal"

@@ -16,7 +16,6 @@ import pytest
 from console import palette
 from console.client import BackendError
 from console.state import ConsoleError
-
 from tests.backend.support import poll_until
 
 pytestmark = pytest.mark.slow
@@ -55,7 +54,8 @@ def test_the_demo_serves_the_page_and_the_console(demo):
     assert viser_page.status_code == 200 and "<html" in viser_page.text.lower()
     assert httpx.post(f"{scene}/tickets", timeout=10).status_code == 401
     ticket = httpx.post(f"{scene}/tickets", headers={"Authorization": f"Bearer {demo.expert_token}"}, timeout=10)
-    assert ticket.status_code == 201 and ticket.json()["websocket"].startswith(f"/api/sessions/{demo.session_id}/scene/ws?ticket=")
+    assert ticket.status_code == 201
+    assert ticket.json()["websocket"].startswith(f"/api/sessions/{demo.session_id}/scene/ws?ticket=")
 
 
 def test_the_console_shows_the_services_registration(demo):
@@ -84,8 +84,9 @@ def test_approving_in_the_viser_panel_reaches_the_headset_and_turns_the_probe_gr
     assert any(e.action == "approval_acked" and e.plane == "psax" for e in audit)
     approve = next(e for e in audit if e.action == "approve" and e.plane == "psax")
     assert approve.details["client"] == "viser-console", "the audit log names the console the decision came from"
-    assert (approve.actor, approve.actor_name, approve.client) == ("expert", "demo expert", "viser-console"), \
+    assert (approve.actor, approve.actor_name, approve.client) == ("expert", "demo expert", "viser-console"), (
         "and the person: the demo's console decides with a token issued to its expert"
+    )
 
 
 def test_an_adjusted_pose_stays_on_the_skin_and_is_what_the_headset_gets(demo):
@@ -110,7 +111,10 @@ def test_an_adjusted_pose_stays_on_the_skin_and_is_what_the_headset_gets(demo):
     np.testing.assert_allclose(t.pose, pose, atol=1e-9), "the service stored exactly the adjusted pose"
     mm = [float(x) for x in re.search(r"position \(([^)]*)\) mm", line).group(1).split(",")]
     np.testing.assert_allclose(np.array(mm) / 1000, pose[:3, 3], atol=2e-4), "and the headset received it"
-    wait(lambda: np.allclose(c.scene.handle(f"/targets/{plane}").position, pose[:3, 3], atol=1e-6), what="the moved probe")
+    wait(
+        lambda: np.allclose(c.scene.handle(f"/targets/{plane}").position, pose[:3, 3], atol=1e-6),
+        what="the moved probe",
+    )
     gui.adjust.value = False
     assert "/adjust/gizmo" not in c.scene.nodes()
 
@@ -152,10 +156,18 @@ def test_rerunning_the_registration_shows_the_new_one(demo):
     wait(lambda: c.registration_id not in (None, old), timeout=600, what="the new registration")
     rid, targets = c.client.targets()
     assert rid == c.registration_id and all(t.state == "proposed" for t in targets)
-    wait(lambda: all(probe_color(demo, t.plane) == palette.STATE_COLORS["proposed"] for t in targets), what="fresh probes")
+    wait(
+        lambda: all(probe_color(demo, t.plane) == palette.STATE_COLORS["proposed"] for t in targets),
+        what="fresh probes",
+    )
 
 
 def test_the_command_line_refuses_bad_options():
-    r = subprocess.run([sys.executable, "-m", "backend.commands.demo", "--exit-after-approvals", "0"], cwd=REPO,
-                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    r = subprocess.run(
+        [sys.executable, "-m", "backend.commands.demo", "--exit-after-approvals", "0"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2 and "--exit-after-approvals: expected an integer >= 1, got 0" in r.stderr

@@ -43,9 +43,21 @@ ADJUSTED = [[1, 0, 0, 0.01], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
 
 
 def test_a_target_entry_of_the_service_parses_with_its_approval():
-    entry = {"plane": "plax", "state": "approved", "T_world_probe": POSE, "landmark": "ics3", "rule": "left sternal border",
-             "on_surface": True, "approval": {"approval_id": "a1", "T_world_probe": ADJUSTED, "adjusted": True,
-                                              "acked_at": 12.5, "active": True}}  # fmt: skip
+    entry = {
+        "plane": "plax",
+        "state": "approved",
+        "T_world_probe": POSE,
+        "landmark": "ics3",
+        "rule": "left sternal border",
+        "on_surface": True,
+        "approval": {
+            "approval_id": "a1",
+            "T_world_probe": ADJUSTED,
+            "adjusted": True,
+            "acked_at": 12.5,
+            "active": True,
+        },
+    }
     t = TargetState.from_json(entry)
     assert (t.plane, t.state, t.approval_id, t.adjusted, t.acknowledged) == ("plax", "approved", "a1", True, True)
     np.testing.assert_allclose(t.pose, ADJUSTED), "an approved target is drawn at its approved pose"
@@ -57,8 +69,14 @@ def test_a_proposed_target_ignores_stale_approval_fields_and_is_drawn_at_its_pro
     t = TargetState.from_json({"plane": "a4c", "state": "proposed", "T_world_probe": POSE, "approval": None})
     assert t.approved_pose is None and not t.acknowledged
     np.testing.assert_allclose(t.pose, POSE)
-    r = TargetState.from_json({"plane": "a4c", "state": "rejected", "T_world_probe": POSE,
-                               "approval": {"approval_id": "old", "T_world_probe": ADJUSTED}})  # fmt: skip
+    r = TargetState.from_json(
+        {
+            "plane": "a4c",
+            "state": "rejected",
+            "T_world_probe": POSE,
+            "approval": {"approval_id": "old", "T_world_probe": ADJUSTED},
+        }
+    )
     assert r.approved_pose is None and r.approval_id is None
 
 
@@ -72,8 +90,12 @@ def test_a_proposed_target_ignores_stale_approval_fields_and_is_drawn_at_its_pro
         # A pose the service would never send: the console refuses to draw it rather than draw it skewed.
         ({"plane": "plax", "T_world_probe": np.diag([2.0, 1, 1, 1]).tolist()}, "not a rigid transform"),
         (
-            {"plane": "plax", "state": "approved", "T_world_probe": POSE,
-             "approval": {"approval_id": "a1", "T_world_probe": np.diag([-1.0, 1, 1, 1]).tolist()}},
+            {
+                "plane": "plax",
+                "state": "approved",
+                "T_world_probe": POSE,
+                "approval": {"approval_id": "a1", "T_world_probe": np.diag([-1.0, 1, 1, 1]).tolist()},
+            },
             "approval T_world_probe: not a rigid transform",
         ),
     ],
@@ -84,12 +106,24 @@ def test_malformed_targets_are_reported(entry, message):
 
 
 def test_a_session_document_parses():
-    doc = {"id": "s1", "label": "bed 3", "captures": [{"id": "c1", "simulation": True}],
-           "jobs": [{"job_id": "j1", "kind": "registration", "state": "done", "fraction": 1.0,
-                     "result": {"registration_id": "r1", "targets": 14}},
-                    {"job_id": "j2", "kind": "registration", "state": "running", "stage": "fitting", "fraction": 0.4}],
-           "registrations": [{"id": "r1", "capture_id": "c1", "summary": {"posture": "supine"}}],
-           "headset": {"connected": True}, "video": {"fpv": {"fps": 9.5}, "ultrasound": {"fps": 10.0}}}  # fmt: skip
+    doc = {
+        "id": "s1",
+        "label": "bed 3",
+        "captures": [{"id": "c1", "simulation": True}],
+        "jobs": [
+            {
+                "job_id": "j1",
+                "kind": "registration",
+                "state": "done",
+                "fraction": 1.0,
+                "result": {"registration_id": "r1", "targets": 14},
+            },
+            {"job_id": "j2", "kind": "registration", "state": "running", "stage": "fitting", "fraction": 0.4},
+        ],
+        "registrations": [{"id": "r1", "capture_id": "c1", "summary": {"posture": "supine"}}],
+        "headset": {"connected": True},
+        "video": {"fpv": {"fps": 9.5}, "ultrasound": {"fps": 10.0}},
+    }
     s = SessionStatus.from_json(doc)
     assert s.simulation and s.headset_connected and s.latest_capture == "c1" and s.latest_registration == "r1"
     assert s.registration_captures == {"r1": "c1"} and s.video_fps == {"fpv": 9.5, "ultrasound": 10.0}
@@ -100,9 +134,15 @@ def test_a_session_document_parses():
 
 def test_each_registration_of_a_session_carries_its_quality_check():
     low = {"ok": False, "assessed": True, "reasons": ["free-space violations: 12% (limit 3%)"], "support": "bed"}
-    doc = {"id": "s1", "captures": [], "jobs": [],
-           "registrations": [{"id": "r1", "capture_id": "c1", "summary": {}},  # a service without the check
-                             {"id": "r2", "capture_id": "c1", "summary": {}, "quality": low}]}  # fmt: skip
+    doc = {
+        "id": "s1",
+        "captures": [],
+        "jobs": [],
+        "registrations": [
+            {"id": "r1", "capture_id": "c1", "summary": {}},  # a service without the check
+            {"id": "r2", "capture_id": "c1", "summary": {}, "quality": low},
+        ],
+    }
     q = SessionStatus.from_json(doc).registration_qualities
     assert q["r1"] == RegistrationQuality() and q["r1"].ok and not q["r1"].assessed
     assert q["r2"].low_confidence and q["r2"].reasons == ("free-space violations: 12% (limit 3%)",)
@@ -124,7 +164,9 @@ def test_a_quality_verdict_the_console_cannot_read_is_low_confidence(raw, low, w
 
 
 def test_a_headset_whose_heartbeat_stopped_reads_lost_not_merely_disconnected():
-    lost = SessionStatus.from_json({"id": "s1", "headset": {"connected": False, "connection_state": "lost", "lost_at": 1.0}})
+    lost = SessionStatus.from_json(
+        {"id": "s1", "headset": {"connected": False, "connection_state": "lost", "lost_at": 1.0}}
+    )
     never = SessionStatus.from_json({"id": "s1", "headset": {"connected": False, "connection_state": None}})
     up = SessionStatus.from_json({"id": "s1", "headset": {"connected": True, "connection_state": "connected"}})
     assert lost.headset_lost and not lost.headset_connected

@@ -42,12 +42,20 @@ def low(demo, tmp_path_factory):
     console = None
     try:
         s = httpx.post(f"{srv.url}/api/sessions").json()
-        r = httpx.post(f"{srv.url}/api/sessions/{s['id']}/captures", content=capture_zip(tmp, np.random.default_rng(3)),
-                       headers={**bearer(s["headset_token"]), "content-type": "application/zip"})  # fmt: skip
+        r = httpx.post(
+            f"{srv.url}/api/sessions/{s['id']}/captures",
+            content=capture_zip(tmp, np.random.default_rng(3)),
+            headers={**bearer(s["headset_token"]), "content-type": "application/zip"},
+        )
         assert r.status_code == 201, r.text
-        assert httpx.post(f"{srv.url}/api/sessions/{s['id']}/registrations", headers=bearer(s["expert_token"])).status_code == 202
+        assert (
+            httpx.post(f"{srv.url}/api/sessions/{s['id']}/registrations", headers=bearer(s["expert_token"])).status_code
+            == 202
+        )
         console = ConsoleServer(BackendClient(srv.url, s["id"], s["expert_token"]), port=0, poll_interval=0.3).start()
-        wait(lambda: console.registration_id is not None and console.gui.quality.low_confidence, 120, "the registration")
+        wait(
+            lambda: console.registration_id is not None and console.gui.quality.low_confidence, 120, "the registration"
+        )
         yield srv, s, console
     finally:
         if console is not None:
@@ -88,7 +96,11 @@ def test_approving_without_a_reason_is_refused_by_the_panel_and_by_the_service(l
     assert _state(console, "plax") == "proposed"
     with pytest.raises(BackendError) as e:
         console.approve("plax")
-    assert e.value.status == 409 and "override" in e.value.detail and LOW_CONFIDENCE_QUALITY["reasons"][0] in e.value.detail
+    assert (
+        e.value.status == 409
+        and "override" in e.value.detail
+        and LOW_CONFIDENCE_QUALITY["reasons"][0] in e.value.detail
+    )
     assert _state(console, "plax") == "proposed"
 
 
@@ -101,4 +113,7 @@ def test_approving_with_a_reason_overrides_and_the_audit_log_says_why(low):
     wait(lambda: _state(console, "psax") == "approved", what="psax approved")
     entry = next(e for e in console.client.audit() if e.action == "approve" and e.plane == "psax")
     assert entry.details["override"] is True and entry.details["override_reason"] == "landmarks checked by palpation"
-    assert entry.details["quality_reasons"] == LOW_CONFIDENCE_QUALITY["reasons"] and entry.details["client"] == "viser-console"
+    assert (
+        entry.details["quality_reasons"] == LOW_CONFIDENCE_QUALITY["reasons"]
+        and entry.details["client"] == "viser-console"
+    )

@@ -78,8 +78,16 @@ def test_a_registration_shows_body_skeleton_landmarks_and_one_probe_per_target(v
     scene.show_capture(capture)
     scene.show_registration(result)
     nodes = scene.nodes()
-    for n in ("/body/mesh", "/skeleton/sternum", "/skeleton/ribs", "/skeleton/cartilage", "/skeleton/clavicles",
-              "/skeleton/spine", "/landmarks/points", "/skin_lines/lines"):  # fmt: skip
+    for n in (
+        "/body/mesh",
+        "/skeleton/sternum",
+        "/skeleton/ribs",
+        "/skeleton/cartilage",
+        "/skeleton/clavicles",
+        "/skeleton/spine",
+        "/landmarks/points",
+        "/skin_lines/lines",
+    ):
         assert n in nodes, n
     mesh = scene.handle("/body/mesh")
     assert len(mesh.vertices) == len(result.body.vertices) and 0 < mesh.opacity < 1, "semi-transparent fitted body"
@@ -107,7 +115,9 @@ def test_a_registration_shows_body_skeleton_landmarks_and_one_probe_per_target(v
     np.testing.assert_allclose(body_pts.points, capture.pointcloud.points[labels >= 0], atol=1e-6)
     assert scene.layer_visible("background") is False
     scene.set_point_colors("rgb")
-    np.testing.assert_array_equal(scene.handle("/capture/pointcloud/points").colors, capture.pointcloud.colors[labels >= 0])
+    np.testing.assert_array_equal(
+        scene.handle("/capture/pointcloud/points").colors, capture.pointcloud.colors[labels >= 0]
+    )
 
 
 @pytest.mark.slow
@@ -118,11 +128,13 @@ def test_target_states_colour_and_place_the_probes(viser_server, registration):
     a, b, c, *rest = result.targets
     moved = a.T_world_probe.copy()
     moved[:3, 3] += 0.01 * moved[:3, 0]
-    scene.set_targets([
-        TargetState(a.plane, "approved", a.T_world_probe, approved_pose=moved, adjusted=True),
-        TargetState(b.plane, "rejected", b.T_world_probe),
-        TargetState(c.plane, "proposed", c.T_world_probe),
-    ])  # fmt: skip
+    scene.set_targets(
+        [
+            TargetState(a.plane, "approved", a.T_world_probe, approved_pose=moved, adjusted=True),
+            TargetState(b.plane, "rejected", b.T_world_probe),
+            TargetState(c.plane, "proposed", c.T_world_probe),
+        ]
+    )
     assert _color(scene.handle(f"/targets/{a.plane}/transducer")) == palette.STATE_COLORS["approved"]
     assert _color(scene.handle(f"/targets/{b.plane}/transducer")) == palette.STATE_COLORS["rejected"]
     assert _color(scene.handle(f"/targets/{c.plane}/transducer")) == palette.STATE_COLORS["proposed"]

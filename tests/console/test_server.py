@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from console.client import BackendClient
-from console.server import ConsoleServer, is_loopback
+from console.server import ConsoleServer
+from pipeline.netaddr import is_loopback
 
 
 @pytest.mark.parametrize("host", ["127.0.0.1", "127.0.0.2", "::1", "localhost"])

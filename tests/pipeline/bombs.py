@@ -90,7 +90,9 @@ def stored(name: str, data: bytes) -> Member:
 def zeros_member(name: str, n: int, prefix: bytes = b"", *, declared: int | None = None) -> Member:
     """A deflated member of ``prefix`` and ``n`` zeros; ``declared`` makes its entry lie about the size."""
     size = len(prefix) + n
-    return Member(name, deflate_zeros(n, prefix), size if declared is None else declared, crc32_zeros(n, zlib.crc32(prefix)), 8)
+    return Member(
+        name, deflate_zeros(n, prefix), size if declared is None else declared, crc32_zeros(n, zlib.crc32(prefix)), 8
+    )
 
 
 def zip_archive(members: Iterable[Member]) -> bytes:
@@ -103,7 +105,9 @@ def zip_archive(members: Iterable[Member]) -> bytes:
         central += struct.pack("<4sHHHHHHLLLHHHHHLL", b"PK\x01\x02", 20, 20, *fields, 0, 0, 0, 0, 0, offset) + name
         count += 1
     count = min(count, 0xFFFF)  # readers go by the directory's size; 0xFFFF says "see zip64", which is absent
-    return bytes(out + central + struct.pack("<4sHHHHLLH", b"PK\x05\x06", 0, 0, count, count, len(central), len(out), 0))
+    return bytes(
+        out + central + struct.pack("<4sHHHHLLH", b"PK\x05\x06", 0, 0, count, count, len(central), len(out), 0)
+    )
 
 
 def many_entries(n: int, base: bytes) -> bytes:

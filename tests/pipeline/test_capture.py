@@ -135,16 +135,37 @@ def _with_view(cap, **changes):
         (lambda c: _with_view(c, T_world_camera=np.diag([1.0, 2.0, 1.0, 1.0])), "not orthonormal"),
         (lambda c: _with_view(c, T_world_camera=np.diag([1.0, 1.0, -1.0, 1.0])), "determinant"),
         (lambda c: _with_view(c, K=np.eye(4)), r"expected shape \(3,3\)"),
-        (lambda c: dataclasses.replace(c, pointcloud=PointCloud(np.zeros((5, 2), np.float32))), r"expected shape \(N,3\)"),
-        (lambda c: dataclasses.replace(c, pointcloud=PointCloud(c.pointcloud.points, normals=np.zeros((3, 3)))), "normals"),
+        (
+            lambda c: dataclasses.replace(c, pointcloud=PointCloud(np.zeros((5, 2), np.float32))),
+            r"expected shape \(N,3\)",
+        ),
+        (
+            lambda c: dataclasses.replace(c, pointcloud=PointCloud(c.pointcloud.points, normals=np.zeros((3, 3)))),
+            "normals",
+        ),
         (lambda c: dataclasses.replace(c, pointcloud=PointCloud(c.pointcloud.points * 1000)), "millimetres"),
-        (lambda c: dataclasses.replace(c, pointcloud=PointCloud(c.pointcloud.points.astype(np.complex64))), "real numbers"),
+        (
+            lambda c: dataclasses.replace(c, pointcloud=PointCloud(c.pointcloud.points.astype(np.complex64))),
+            "real numbers",
+        ),
         (lambda c: dataclasses.replace(c, pointcloud=PointCloud(np.zeros((0, 3), np.float32))), "empty"),
-        (lambda c: dataclasses.replace(c, views=()), r"prior 0 \(view '001'\): refers to a view that is not in the capture"),
+        (
+            lambda c: dataclasses.replace(c, views=()),
+            r"prior 0 \(view '001'\): refers to a view that is not in the capture",
+        ),
         (lambda c: _with_view(c, image=np.zeros((4, 4), np.uint8)), "uint8 RGB"),
-        (lambda c: dataclasses.replace(c, priors=(dataclasses.replace(c.priors[0], view="999"),)), "not in the capture"),
-        (lambda c: dataclasses.replace(c, priors=(dataclasses.replace(c.priors[0], faces=np.array([[0, 1, 99]])),)), "faces index"),
-        (lambda c: dataclasses.replace(c, priors=(dataclasses.replace(c.priors[0], part_labels=np.full(10, 7)),)), "part_labels"),
+        (
+            lambda c: dataclasses.replace(c, priors=(dataclasses.replace(c.priors[0], view="999"),)),
+            "not in the capture",
+        ),
+        (
+            lambda c: dataclasses.replace(c, priors=(dataclasses.replace(c.priors[0], faces=np.array([[0, 1, 99]])),)),
+            "faces index",
+        ),
+        (
+            lambda c: dataclasses.replace(c, priors=(dataclasses.replace(c.priors[0], part_labels=np.full(10, 7)),)),
+            "part_labels",
+        ),
         (lambda c: dataclasses.replace(c, posture_hint="sitting"), "posture_hint"),
     ],
 )
@@ -381,9 +402,18 @@ def test_ray_origins_use_the_best_evidence(rng):
         ({"sensor_origins": np.array([["a", "b", "c"]])}, r"pointcloud.sensor_origins: expected real numbers"),
         ({"sensor_origins": np.array([[0.0, 0.0, 1500.0]])}, r"sensor_origins: an origin lies 1500.0 m from the cloud"),
         ({"sensor_index": np.zeros(400, np.int32)}, "sensor_index is given without pointcloud.sensor_origins"),
-        ({"sensor_origins": np.zeros((2, 3)), "sensor_index": np.zeros(400)}, r"pointcloud.sensor_index: expected integers"),
-        ({"sensor_origins": np.zeros((2, 3)), "sensor_index": np.zeros(399, np.int64)}, r"pointcloud.sensor_index: expected shape \(400\)"),
-        ({"sensor_origins": np.zeros((2, 3)), "sensor_index": np.full(400, 2)}, r"sensor_index must index sensor_origins \(0..1\)"),
+        (
+            {"sensor_origins": np.zeros((2, 3)), "sensor_index": np.zeros(400)},
+            r"pointcloud.sensor_index: expected integers",
+        ),
+        (
+            {"sensor_origins": np.zeros((2, 3)), "sensor_index": np.zeros(399, np.int64)},
+            r"pointcloud.sensor_index: expected shape \(400\)",
+        ),
+        (
+            {"sensor_origins": np.zeros((2, 3)), "sensor_index": np.full(400, 2)},
+            r"sensor_index must index sensor_origins \(0..1\)",
+        ),
         ({"sensor_origins": np.zeros((2, 3)), "sensor_index": np.full(400, -1)}, "sensor_index must index"),
         ({"sensor_origins": np.zeros((2, 3)), "sensor_index": np.zeros(400, bool)}, "expected integers"),
     ],
@@ -404,7 +434,9 @@ def test_sensor_origin_limit_and_priors_need_views(rng):
 
 
 def test_bad_sensor_arrays_on_disk_are_capture_errors(tmp_path, rng):
-    d = save_capture(_depth_only(rng, sensor_origins=np.zeros((2, 3)), sensor_index=np.zeros(400, np.int32)), tmp_path / "cap")
+    d = save_capture(
+        _depth_only(rng, sensor_origins=np.zeros((2, 3)), sensor_index=np.zeros(400, np.int32)), tmp_path / "cap"
+    )
     with np.load(d / "pointcloud.npz") as z:
         arrays = dict(z)
     arrays["sensor_index"] = np.full(400, 7, np.int32)

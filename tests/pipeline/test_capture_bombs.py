@@ -123,7 +123,9 @@ def test_a_small_flat_capture_is_not_a_bomb(tmp_path, rng):
     """Under 32 MiB unpacked any ratio is fine: a black 64x48 view compresses 100 times."""
     cap = small_capture(rng)
     flat = tuple(type(v)(v.id, np.zeros_like(v.image), v.K, v.T_world_camera, v.timestamp) for v in cap.views)
-    path = save_capture(type(cap)(flat, cap.pointcloud, cap.priors, cap.posture_hint, cap.metadata), tmp_path / "flat.zip")
+    path = save_capture(
+        type(cap)(flat, cap.pointcloud, cap.priors, cap.posture_hint, cap.metadata), tmp_path / "flat.zip"
+    )
     assert len(load_capture(path).views) == 3
 
 
@@ -170,6 +172,6 @@ def test_two_manifests_are_refused(tmp_path, files):
         (b'{"metadata": "' + b"x" * 2_000_000 + b'"}', "manifest.json: 2000016 bytes; the limit is 1048576"),
         (b'{"format": "pipg-capture\xff"}', "manifest.json: not valid JSON"),
     ],
-)  # fmt: skip
+)
 def test_hostile_manifests_are_capture_errors(tmp_path, files, manifest, message):
     _assert_refused_cheaply(_zip(tmp_path, {**files, "manifest.json": manifest}), message)

@@ -53,7 +53,9 @@ def test_each_family_template_is_classified_as_its_posture_in_any_heading_and_ti
     params = body.default_params()
     import torch
 
-    params.pose = torch.as_tensor(limb_pose(rest.joints, {k: np.asarray(v) for k, v in family.segments.items()}), dtype=params.pose.dtype)[None]
+    params.pose = torch.as_tensor(
+        limb_pose(rest.joints, {k: np.asarray(v) for k, v in family.segments.items()}), dtype=params.pose.dtype
+    )[None]
     joints_b = body.posed(params).joints  # B = S here: identity global transform
     rng = np.random.default_rng(1)
     for _ in range(6):

@@ -31,10 +31,14 @@ def test_each_closed_set_is_its_literal_types_values():
         (spec.RESULT_FILES, spec.ResultFile),
         (spec.JOB_STATES, spec.JobStateName),
         (spec.TARGET_STATES, spec.TargetStateName),
+        (spec.SESSION_ROLES, spec.SessionRole),
+        (spec.DECIDERS, spec.Decider),
     ]
     for values, literal in sets:
         assert values == get_args(literal) and len(set(values)) == len(values)
     assert spec.TERMINAL_JOB_STATES < set(spec.JOB_STATES) and spec.DEFAULT_PRESET in spec.PRESETS
+    assert set(spec.ACTIVE_JOB_STATES) == set(spec.JOB_STATES) - spec.TERMINAL_JOB_STATES == {"queued", "running"}
+    assert set(spec.SESSION_ROLES) < set(spec.DECIDERS)
     assert set(spec.LYING_POSTURES) | set(spec.RAISED_POSTURES) == set(spec.POSTURES)
     assert spec.PLANES == tuple(spec.PLANE_TITLES) and all(t.strip() for t in spec.PLANE_TITLES.values())
 

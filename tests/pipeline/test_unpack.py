@@ -103,10 +103,14 @@ def test_a_member_that_lies_about_its_size_is_cut_off_there():
 def test_the_budget_refuses_before_charging():
     budget = UnpackBudget(max_bytes=100 << 20, max_ratio=10, exempt_bytes=1 << 20)
     budget.charge("a", 1 << 20)  # under the exempt amount: any ratio
-    with pytest.raises(CaptureError, match=r"b: the capture would inflate to \d+ bytes from 0 stored .*decompression bomb"):
+    with pytest.raises(
+        CaptureError, match=r"b: the capture would inflate to \d+ bytes from 0 stored .*decompression bomb"
+    ):
         budget.charge("b", 1)
     budget.charge("c", 1 << 20, 1 << 20)
-    with pytest.raises(CaptureError, match="d: declares 104857600 bytes, which takes the capture past its limit of 104857600"):
+    with pytest.raises(
+        CaptureError, match="d: declares 104857600 bytes, which takes the capture past its limit of 104857600"
+    ):
         budget.charge("d", 100 << 20, 100 << 20)
     assert (budget.unpacked, budget.stored) == (2 << 20, 1 << 20), "a refused charge is not counted"
 
@@ -122,15 +126,23 @@ def test_stored_bytes_are_credited_once_per_archive():
 def test_npz_headers_are_read_without_the_data():
     archive = NpzArchive(npz_bomb("points", (268_435_456, 3)), "pointcloud.npz")
     (header,) = archive.headers.values()
-    assert (header.key, header.shape, header.dtype, header.rows) == ("points", (268_435_456, 3), np.float32, 268_435_456)
+    assert (header.key, header.shape, header.dtype, header.rows) == (
+        "points",
+        (268_435_456, 3),
+        np.float32,
+        268_435_456,
+    )
     assert header.nbytes == 3 * GIB
 
 
 @pytest.mark.parametrize(
     "descr, message",
-    [("|O", "dtype object is not accepted"), ("<M8[s]", r"dtype datetime64\[s\] is not accepted"),
-     ([("x", "<f4")], r"dtype \[\('x', '<f4'\)\] is not accepted")],
-)  # fmt: skip
+    [
+        ("|O", "dtype object is not accepted"),
+        ("<M8[s]", r"dtype datetime64\[s\] is not accepted"),
+        ([("x", "<f4")], r"dtype \[\('x', '<f4'\)\] is not accepted"),
+    ],
+)
 def test_npz_dtypes_other_than_numbers_and_strings_are_refused(descr, message):
     header = io.BytesIO()
     np.lib.format.write_array_header_1_0(header, {"descr": descr, "fortran_order": False, "shape": (2,)})

@@ -26,17 +26,24 @@ def parse(*argv: str) -> argparse.Namespace:
 
 def test_options_become_the_benchmark_configuration():
     c = bench.config_from_args(parse())
-    assert (c.n_subjects, c.synth_preset, c.postures, c.modes) == (10, "default", ("supine", "left_lateral"), ("full", "icp_only", "rgb_only"))
+    expected = (10, "default", ("supine", "left_lateral"), ("full", "icp_only", "rgb_only"))
+    assert (c.n_subjects, c.synth_preset, c.postures, c.modes) == expected
     assert c.torch_threads == 1 and bench.config_from_args(parse("--threads", "0")).torch_threads is None
     q = bench.config_from_args(parse("--quick"))
     assert (q.n_subjects, q.synth_preset) == (bench.QUICK_SUBJECTS, bench.QUICK_PRESET)
-    c = bench.config_from_args(
-        parse("--quick", "--n", "3", "--preset", "default", "--prior-bias", "40,10", "--depth-noise", "2", "--compliance-mm", "7",
-              "--compliance-tilt-deg", "3", "--modes", "full", "--postures", "supine", "--push", "beam", "--threads", "2")
-    )  # fmt: skip
-    assert (c.n_subjects, c.synth_preset, c.modes, c.postures, c.torch_threads) == (3, "default", ("full",), ("supine",), 2)
+    options = (
+        "--quick --n 3 --preset default --prior-bias 40,10 --depth-noise 2 --compliance-mm 7 "
+        "--compliance-tilt-deg 3 --modes full --postures supine --push beam --threads 2"
+    )
+    c = bench.config_from_args(parse(*options.split()))
+    expected = (3, "default", ("full",), ("supine",), 2)
+    assert (c.n_subjects, c.synth_preset, c.modes, c.postures, c.torch_threads) == expected
     assert (c.prior_bias_mean, c.prior_bias_sd, c.depth_noise_scale) == (pytest.approx(0.04), pytest.approx(0.01), 2.0)
-    assert c.novice.position_sd == pytest.approx(0.007) and c.novice.tilt_sd == pytest.approx(np.deg2rad(3)) and c.novice.push == "beam"
+    assert (
+        c.novice.position_sd == pytest.approx(0.007)
+        and c.novice.tilt_sd == pytest.approx(np.deg2rad(3))
+        and c.novice.push == "beam"
+    )
     assert bench.config_from_args(parse("--prior-bias", "25")).prior_bias_sd is None
 
 

@@ -36,14 +36,28 @@ def test_import_cloud_writes_a_depth_only_capture(tmp_path):
     points, colors = _points()
     ply = write_ply(tmp_path / "scan.ply", points * 1000, colors, binary=True)
     out = tmp_path / "cap.zip"
-    r = pipg("import", "cloud", str(ply), "--out", str(out), "--up=-y", "--units", "mm", "--sensor-origin=0,-2000,0", "--posture-hint", "supine")
+    r = pipg(
+        "import",
+        "cloud",
+        str(ply),
+        "--out",
+        str(out),
+        "--up=-y",
+        "--units",
+        "mm",
+        "--sensor-origin=0,-2000,0",
+        "--posture-hint",
+        "supine",
+    )
     assert r.returncode == 0, r.stderr
     assert "imported 300 points from scan.ply" in r.stdout and "no views" in r.stdout
     cap = load_capture(out)
     T = np.asarray(cap.metadata["T_world_file"])
     assert np.allclose(cap.pointcloud.points, (points.astype(float) * 1000) @ T[:3, :3].T, atol=1e-6)
     assert np.allclose(cap.pointcloud.sensor_origins, [[0, 0, 2]]) and np.array_equal(cap.pointcloud.colors, colors)
-    assert cap.posture_hint == "supine" and cap.metadata["source_file"] == "scan.ply" and cap.metadata["import"] == "cloud"
+    assert (
+        cap.posture_hint == "supine" and cap.metadata["source_file"] == "scan.ply" and cap.metadata["import"] == "cloud"
+    )
     check = pipg("check", str(out))
     assert check.returncode == 0 and "0 views, 300 points" in check.stdout
 
@@ -76,7 +90,9 @@ def test_import_cloud_never_clobbers_and_reports_bad_input(tmp_path, capsys):
 def test_import_rgbd_fuses_a_plain_sequence(tmp_path, capsys):
     root = scenes.write_plain(scenes.record(n_frames=8), tmp_path / "seq")
     out = tmp_path / "cap"
-    r = cli(capsys, "import", "rgbd", str(root), "--out", str(out), "--views", "3", "--voxel", "0.01", "--max-depth", "4")
+    r = cli(
+        capsys, "import", "rgbd", str(root), "--out", str(out), "--views", "3", "--voxel", "0.01", "--max-depth", "4"
+    )
     assert r.returncode == 0, r.stderr
     assert "8 of 8 frames fused" in r.stdout and "3 views" in r.stdout and "10 mm voxels" in r.stdout
     cap = load_capture(out)

@@ -26,7 +26,9 @@ def posed(body: BodyModel, posture: str = "supine", **shape: float) -> tuple[Pos
     for k, v in shape.items():
         p.shape[0, body.shape_names.index(k)] = v
     R = POSTURE_ROTATIONS[posture]
-    p = p.with_transform(torch.tensor(R, dtype=p.shape.dtype)[None], torch.tensor(TRANSLATION, dtype=p.shape.dtype)[None])
+    p = p.with_transform(
+        torch.tensor(R, dtype=p.shape.dtype)[None], torch.tensor(TRANSLATION, dtype=p.shape.dtype)[None]
+    )
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, TRANSLATION
     return body.posed(p), T

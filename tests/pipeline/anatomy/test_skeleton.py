@@ -74,7 +74,15 @@ def test_names_cover_the_contract(fitted):
 def test_landmarks_in_anatomical_order(fitted, posture):
     _, _, sk = fitted[posture]
     L = sk.landmarks
-    chain = ["jugular_notch", "manubrium", "sternal_angle", "sternal_body", "xiphisternal_joint", "xiphoid", "subxiphoid"]
+    chain = [
+        "jugular_notch",
+        "manubrium",
+        "sternal_angle",
+        "sternal_body",
+        "xiphisternal_joint",
+        "xiphoid",
+        "subxiphoid",
+    ]
     levels = [level(sk, L[n]) for n in chain]
     assert all(a > b for a, b in zip(levels, levels[1:], strict=False)), dict(zip(chain, levels, strict=True))
     # Intercostal spaces are numbered downward on every line, both sides.
@@ -178,7 +186,11 @@ def test_pmi_in_the_fifth_space_at_the_midclavicular_line(fitted):
     pmi_x = thorax_x(sk, L["pmi"])
     assert 0.8 * m["midclavicular_left"] < pmi_x <= m["midclavicular_left"]
     lv = level(sk, L["pmi"])
-    assert level(sk, L[ics_name(5, "left", "midclavicular")]) - 0.01 < lv < level(sk, L[ics_name(4, "left", "midclavicular")])
+    assert (
+        level(sk, L[ics_name(5, "left", "midclavicular")]) - 0.01
+        < lv
+        < level(sk, L[ics_name(4, "left", "midclavicular")])
+    )
     # Clavicle midpoint = midclavicular line; the clavicle runs from the notch to the shoulder.
     for side in SIDES:
         c = sk.lines[f"clavicle_{side}"]

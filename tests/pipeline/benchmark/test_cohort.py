@@ -25,7 +25,9 @@ from pipeline.synthetic.generate import synthesize
 def test_the_cohort_definition_is_deterministic_by_seed():
     a = define_cohort(BenchConfig(n_subjects=2, seed=4, stratify=False))
     assert a == define_cohort(BenchConfig(n_subjects=2, seed=4, stratify=False))
-    assert [s.synth_seed for s in a] != [s.synth_seed for s in define_cohort(BenchConfig(n_subjects=2, seed=5, stratify=False))]
+    assert [s.synth_seed for s in a] != [
+        s.synth_seed for s in define_cohort(BenchConfig(n_subjects=2, seed=5, stratify=False))
+    ]
     assert len({s.synth_seed for s in a}) == 2
     cases = cohort_cases(BenchConfig(n_subjects=2), a)
     assert [c.id for c in cases] == [f"S0{i}-{p}" for i in (1, 2) for p in ("supine", "left_lateral")]
@@ -78,7 +80,15 @@ def test_overrides_reach_the_simulator():
 
 
 def test_the_paper_plane_sets():
-    assert PAPER_PLANES["supine"] == ("plax", "psax", "sc4c", "lung_r_ant_upper", "lung_l_ant_upper", "lung_r_cpa", "lung_l_cpa")
+    assert PAPER_PLANES["supine"] == (
+        "plax",
+        "psax",
+        "sc4c",
+        "lung_r_ant_upper",
+        "lung_l_ant_upper",
+        "lung_r_cpa",
+        "lung_l_cpa",
+    )
     assert PAPER_PLANES["left_lateral"] == tuple(p for p in PAPER_PLANES["supine"] if p != "lung_l_cpa")
     assert all(p in PLANES for ps in PAPER_PLANES.values() for p in ps)
     assert BenchConfig(planes="all").scored_planes("supine") == PLANES
@@ -88,7 +98,15 @@ def test_the_paper_plane_sets():
     config = BenchConfig()
     assert config.metric_planes("supine", "e_depth") == PAPER_PLANES["supine"]
     assert config.metric_planes("supine", "e_utility") == PAPER_ANATOMY_PLANES["supine"]
-    assert config.scored_planes("left_lateral") == ("plax", "psax", "sc4c", "ssn", "lung_r_ant_upper", "lung_l_ant_upper", "lung_r_cpa")
+    assert config.scored_planes("left_lateral") == (
+        "plax",
+        "psax",
+        "sc4c",
+        "ssn",
+        "lung_r_ant_upper",
+        "lung_l_ant_upper",
+        "lung_r_cpa",
+    )
 
 
 @pytest.mark.slow
@@ -120,9 +138,13 @@ def test_a_failing_registration_is_reported_as_failed_not_dropped():
     # Priors 1.5 m behind the patient along every optical axis: they overlap no patient point, so
     # the modes that fit the point cloud cannot register; the RGB-only fit still runs.
     config = BenchConfig(
-        n_subjects=1, postures=("supine",), synth_preset="small", modes=("full", "rgb_only"), prior_bias_mean=1.5,
+        n_subjects=1,
+        postures=("supine",),
+        synth_preset="small",
+        modes=("full", "rgb_only"),
+        prior_bias_mean=1.5,
         stratify=False,
-    )  # fmt: skip
+    )
     run = run_cohort(config)
     assert len(run.cases) == 1 and run.cases[0].ok
     full, rgb = run.cases[0].modes

@@ -105,7 +105,9 @@ def test_a_tilted_beam_multiplies_the_depth_error_only_when_pushed_along_the_bea
     assert by_normal.e_depth == pytest.approx(0.007, abs=1e-9)
     assert by_beam.e_depth == pytest.approx(0.014, abs=1e-9)
     # Both variants are always recorded, whichever one the table uses.
-    assert by_normal.e_depth_beam == pytest.approx(by_beam.e_depth) and by_beam.e_depth_normal == pytest.approx(by_normal.e_depth)
+    assert by_normal.e_depth_beam == pytest.approx(by_beam.e_depth) and by_beam.e_depth_normal == pytest.approx(
+        by_normal.e_depth
+    )
 
 
 def test_a_beam_line_that_misses_the_skin_falls_back_to_the_nearest_skin_point(skin):

@@ -33,7 +33,16 @@ _SMPLX_ID = {name: min(k for k, v in SMPLX_PARTS.items() if v == name) for name 
 
 
 def _write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray, inst: np.ndarray, label: np.ndarray) -> None:
-    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("inst_label", "u1"), ("label", "u1")]
+    fields = [
+        ("x", "<f4"),
+        ("y", "<f4"),
+        ("z", "<f4"),
+        ("red", "u1"),
+        ("green", "u1"),
+        ("blue", "u1"),
+        ("inst_label", "u1"),
+        ("label", "u1"),
+    ]
     data = np.zeros(len(xyz), dtype=fields)
     data["x"], data["y"], data["z"] = xyz.T
     data["red"], data["green"], data["blue"] = rgb.T
@@ -77,8 +86,11 @@ def segfit_dir(tmp_path_factory) -> Path:
     _write_ply(root / "scans" / f"{DEV_SCAN}.ply", xyz, np.full((len(xyz), 3), 128, np.uint8), inst, labels)
     # SMPL-X's root axes: x left, y up, z forward (anterior).
     R_smplx = np.column_stack([R[:, 0], R[:, 2], -R[:, 1]])
-    truth = {"global_orient": Rotation.from_matrix(R_smplx).as_rotvec()[None].astype(np.float32),
-             "transl": t[None].astype(np.float32), "betas": np.zeros((1, 10), np.float32)}  # fmt: skip
+    truth = {
+        "global_orient": Rotation.from_matrix(R_smplx).as_rotvec()[None].astype(np.float32),
+        "transl": t[None].astype(np.float32),
+        "betas": np.zeros((1, 10), np.float32),
+    }
     with open(root / "truths" / f"camera_wearer_{DEV_SCAN}.pkl", "wb") as f:
         pickle.dump(truth, f)
     # A held-out recording: garbage, so that opening it would fail the tests.
@@ -156,7 +168,9 @@ def test_a_simulated_person_in_the_segfit_layout_registers_and_scores(segfit_dir
     assert summary["all"]["cases"] == 2 and summary["all"]["unflagged_bad_fits"] == 0
 
 
-@pytest.mark.skipif(not os.environ.get("PIPG_REAL_DATA"), reason="set PIPG_REAL_DATA to SegFit's example/egobody folder")
+@pytest.mark.skipif(
+    not os.environ.get("PIPG_REAL_DATA"), reason="set PIPG_REAL_DATA to SegFit's example/egobody folder"
+)
 def test_real_development_persons():
     """REAL DATA: two development persons; each fit is either sound or flagged, never a confident wrong fit."""
     persons = development_persons(development_scans(os.environ["PIPG_REAL_DATA"]))[:2]

@@ -7,7 +7,16 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.benchmark import BenchConfig, CaseRun, CaseSpec, CohortRun, CohortSubject, ModeRun, summarize, write_report
+from pipeline.benchmark import (
+    BenchConfig,
+    CaseRun,
+    CaseSpec,
+    CohortRun,
+    CohortSubject,
+    ModeRun,
+    summarize,
+    write_report,
+)
 from pipeline.benchmark.metrics import PlaneScore
 from pipeline.benchmark.report import REPORT_FORMAT, check_output_dir
 from pipeline.benchmark.summary import Stat
@@ -35,7 +44,9 @@ def subject(i: int) -> CohortSubject:
     return CohortSubject(i, 100 + i, "female" if i % 2 == 0 else "male", 1.7, 70.0, 24.2, "average")
 
 
-def mode_run(mode: str, depths: list[float], tilt_deg: float = 3.0, seconds: float = 2.0, posture: str = "supine") -> ModeRun:
+def mode_run(
+    mode: str, depths: list[float], tilt_deg: float = 3.0, seconds: float = 2.0, posture: str = "supine"
+) -> ModeRun:
     scores = tuple(plane_score(d, 2 * d, 3 * d, plane=f"p{k}") for k, d in enumerate(depths))
     return ModeRun(
         mode,
@@ -57,7 +68,12 @@ def run() -> CohortRun:
     config = BenchConfig(n_subjects=2, synth_preset="small")
     subs = (subject(0), subject(1))
     cases = []
-    depth = {("S01", "supine"): [2.0, 4.0], ("S01", "left_lateral"): [6.0], ("S02", "supine"): [8.0, 10.0], ("S02", "left_lateral"): [1.0]}
+    depth = {
+        ("S01", "supine"): [2.0, 4.0],
+        ("S01", "left_lateral"): [6.0],
+        ("S02", "supine"): [8.0, 10.0],
+        ("S02", "left_lateral"): [1.0],
+    }
     k = 0
     for s in subs:
         for posture in config.postures:
@@ -67,10 +83,22 @@ def run() -> CohortRun:
                 if (s.label, posture) == ("S02", "left_lateral")
                 else mode_run("full", d, seconds=4.0 + 2 * k, posture=posture)
             )
-            modes = (full, mode_run("icp_only", [x + 5 for x in d], seconds=3.0), mode_run("rgb_only", [x + 20 for x in d], seconds=1.0))
+            modes = (
+                full,
+                mode_run("icp_only", [x + 5 for x in d], seconds=3.0),
+                mode_run("rgb_only", [x + 20 for x in d], seconds=1.0),
+            )
             cases.append(CaseRun(CaseSpec(k, s, posture), True, None, 2.0, None, modes))
             k += 1
-    return CohortRun(config, subs, tuple(cases), wall_seconds=60.0, peak_rss=int(1.5 * 2**30), load_average=(1.0, 1.5), torch_threads=2)
+    return CohortRun(
+        config,
+        subs,
+        tuple(cases),
+        wall_seconds=60.0,
+        peak_rss=int(1.5 * 2**30),
+        load_average=(1.0, 1.5),
+        torch_threads=2,
+    )
 
 
 def test_stat_uses_the_sample_sd_and_skips_nan():

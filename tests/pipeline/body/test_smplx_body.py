@@ -18,6 +18,7 @@ for wrist in (20, 21):
     for finger in range(5):
         PARENTS += [wrist, base + 3 * finger, base + 3 * finger + 1]
 
+# fmt: off
 # Rest joint positions of a T-posed adult, SMPL-X native frame (x left, y up, z front).
 BODY = {
     0: (0, 0.0, 0), 1: (0.09, -0.08, 0), 2: (-0.09, -0.08, 0), 3: (0, 0.1, -0.02), 4: (0.1, -0.5, 0),
@@ -26,7 +27,8 @@ BODY = {
     14: (-0.07, 0.42, 0), 15: (0, 0.58, 0.02), 16: (0.19, 0.43, -0.01), 17: (-0.19, 0.43, -0.01),
     18: (0.45, 0.43, -0.02), 19: (-0.45, 0.43, -0.02), 20: (0.7, 0.43, -0.01), 21: (-0.7, 0.43, -0.01),
     22: (0, 0.56, 0.05), 23: (0.03, 0.63, 0.08), 24: (-0.03, 0.63, 0.08),
-}  # fmt: skip
+}
+# fmt: on
 
 
 def write_tiny_smplx(path, num_betas=10):
@@ -37,8 +39,10 @@ def write_tiny_smplx(path, num_betas=10):
     for j in range(J):
         joints[j] = BODY[j] if j in BODY else joints[PARENTS[j]] + (0.02 * np.sign(joints[PARENTS[j]][0]), 0, 0)
     corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * 0.03
+    # fmt: off
     cube_faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                           [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])  # fmt: skip
+                           [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    # fmt: on
     v = (joints[:, None] + corners[None]).reshape(-1, 3)
     f = (cube_faces[None] + 8 * np.arange(J)[:, None, None]).reshape(-1, 3)
     weights = np.repeat(np.eye(J), 8, axis=0)
@@ -134,7 +138,9 @@ def test_corrupt_file_is_a_clear_error(tmp_path, monkeypatch):
 
 def test_cli_reports_missing_smplx_without_traceback(tmp_path):
     env = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}
-    r = subprocess.run([sys.executable, "-m", "backend.cli", "body", "--model", "smplx"], capture_output=True, text=True, env=env)
+    r = subprocess.run(
+        [sys.executable, "-m", "backend.cli", "body", "--model", "smplx"], capture_output=True, text=True, env=env
+    )
     assert r.returncode == 2
     assert "PIPG_SMPLX_DIR" in r.stderr and "Traceback" not in r.stderr
 

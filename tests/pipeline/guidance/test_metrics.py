@@ -101,7 +101,9 @@ def test_pose_errors_bundle():
     T_b = pose(rot("z", 30), (0.0, 0.03, 0.04))
     e = pose_errors(T_a, T_b, np.array([0.0, 0.0, 1.0]))
     assert (
-        e.position == pytest.approx(0.05) and e.tilt == pytest.approx(0.0, abs=1e-7) and e.spin == pytest.approx(np.deg2rad(30))
+        e.position == pytest.approx(0.05)
+        and e.tilt == pytest.approx(0.0, abs=1e-7)
+        and e.spin == pytest.approx(np.deg2rad(30))
     )
     j = e.to_json()
     assert j["e_pos_mm"] == pytest.approx(50.0) and j["e_spin_deg"] == pytest.approx(30.0)

@@ -105,7 +105,9 @@ def test_beam_and_marker_follow_each_rule(scenes, posture):
         rule = RULES[plane]
         p = contact(t)
         n_in = (
-            -t.surface_normal if rule.tilt_reference == "skin" else -unit(sum(w * sk.normal_of(n) for n, w in rule.landmarks))
+            -t.surface_normal
+            if rule.tilt_reference == "skin"
+            else -unit(sum(w * sk.normal_of(n) for n, w in rule.landmarks))
         )
         if rule.rotate_from is not None:
             base = targets[rule.rotate_from]

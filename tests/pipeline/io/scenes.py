@@ -47,7 +47,8 @@ def ring_poses(n: int, radius: float = 1.2, height: float = 1.5) -> list[np.ndar
 def render(T_world_camera: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     """Depth (z in C, metres) and RGB colour of the scene seen from one camera."""
     v, u = np.mgrid[0:height, 0:width]
-    rays_c = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], axis=-1).reshape(-1, 3)
+    rays_c = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], axis=-1)
+    rays_c = rays_c.reshape(-1, 3)
     d = rays_c @ T_world_camera[:3, :3].T  # ray parameter t along d is the camera-frame depth
     c = T_world_camera[:3, 3]
     best = np.full(len(d), np.inf)
@@ -60,8 +61,14 @@ def render(T_world_camera: np.ndarray, K: np.ndarray, width: int, height: int) -
     t = np.where(t > 0, t, np.inf)
     hit = t < best
     best[hit], rgb[hit] = t[hit], SPHERE_RGB
-    for axis, level, name in ((2, 0.0, "floor"), (2, CEILING, "ceiling"), (0, ROOM_HALF, "wall"), (0, -ROOM_HALF, "wall"),
-                              (1, ROOM_HALF, "wall"), (1, -ROOM_HALF, "wall")):  # fmt: skip
+    for axis, level, name in (
+        (2, 0.0, "floor"),
+        (2, CEILING, "ceiling"),
+        (0, ROOM_HALF, "wall"),
+        (0, -ROOM_HALF, "wall"),
+        (1, ROOM_HALF, "wall"),
+        (1, -ROOM_HALF, "wall"),
+    ):
         with np.errstate(divide="ignore", invalid="ignore"):
             t = (level - c[axis]) / d[:, axis]
         t = np.where(t > 0, t, np.inf)
@@ -98,7 +105,14 @@ def write_plain(rec: Recording, root: Path, *, depth_scale: float | None = None)
     for i, (depth, color) in enumerate(zip(rec.depths, rec.colors)):
         _png(root / "color" / f"{i:06d}.png", color)
         _png(root / "depth" / f"{i:06d}.png", np.round(depth * scale).astype(np.uint16))
-    doc = {"fx": rec.K[0, 0], "fy": rec.K[1, 1], "cx": rec.K[0, 2], "cy": rec.K[1, 2], "width": rec.width, "height": rec.height}
+    doc = {
+        "fx": rec.K[0, 0],
+        "fy": rec.K[1, 1],
+        "cx": rec.K[0, 2],
+        "cy": rec.K[1, 2],
+        "width": rec.width,
+        "height": rec.height,
+    }
     if depth_scale is not None:
         doc["depth_scale"] = depth_scale
     (root / "intrinsics.json").write_text(json.dumps(doc))
@@ -117,7 +131,9 @@ def tum_times(i: int) -> tuple[float, float]:
 
 def write_tum(rec: Recording, root: Path, *, intrinsics_json: bool = True, orphan_depth: bool = True) -> Path:
     """The TUM RGB-D layout; with ``orphan_depth`` one extra depth frame has no pose within 20 ms."""
-    rgb_lines, depth_lines, gt_lines = ["# color images", "# timestamp filename"], ["# depth maps"], ["# timestamp tx ty tz qx qy qz qw"]
+    rgb_lines = ["# color images", "# timestamp filename"]
+    depth_lines = ["# depth maps"]
+    gt_lines = ["# timestamp tx ty tz qx qy qz qw"]
     for i, (depth, color, T) in enumerate(zip(rec.depths, rec.colors, rec.poses)):
         t_depth, t_rgb = tum_times(i)
         _png(root / "rgb" / f"{t_rgb:.6f}.png", color)

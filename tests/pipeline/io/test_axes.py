@@ -23,7 +23,9 @@ def test_units_scale_and_the_transform_maps_points():
     assert np.array_equal(world_from_file(), np.eye(4))
 
 
-@pytest.mark.parametrize("up, units, message", [("z", "m", "up axis must be one of"), ("+z", "cm", "units must be one of")])
+@pytest.mark.parametrize(
+    "up, units, message", [("z", "m", "up axis must be one of"), ("+z", "cm", "units must be one of")]
+)
 def test_unknown_axis_or_units(up, units, message):
     with pytest.raises(CaptureError, match=message):
         world_from_file(up, units)

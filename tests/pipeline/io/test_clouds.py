@@ -35,12 +35,17 @@ def write_ply(path, points, colors=None, *, binary=False, extra=True):
     if colors is not None:
         for k, c in enumerate(("red", "green", "blue")):
             rec[c] = colors[:, k]
-    header = "ply\nformat {} 1.0\ncomment made by a test\nelement vertex {}\n".format("binary_little_endian" if binary else "ascii", n)
+    header = "ply\nformat {} 1.0\ncomment made by a test\nelement vertex {}\n".format(
+        "binary_little_endian" if binary else "ascii", n
+    )
     header += "".join(f"property {ply} {name}\n" for name, _, ply in fields) + "end_header\n"
     if binary:
         path.write_bytes(header.encode() + rec.tobytes())
     else:
-        rows = "".join(" ".join(repr(float(v)) if rec.dtype[k].kind == "f" else str(int(v)) for k, v in enumerate(r)) + "\n" for r in rec)
+        rows = "".join(
+            " ".join(repr(float(v)) if rec.dtype[k].kind == "f" else str(int(v)) for k, v in enumerate(r)) + "\n"
+            for r in rec
+        )
         path.write_text(header + rows)
     return path
 
@@ -58,11 +63,16 @@ def write_pcd(path, points, colors=None, *, binary=False, rgb_as_float_text=Fals
         names, sizes, types = names + ["rgb"], sizes + ["4"], types + ["F"]
     header = (
         "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n"
-        f"FIELDS {' '.join(names)}\nSIZE {' '.join(sizes)}\nTYPE {' '.join(types)}\nCOUNT {' '.join('1' for _ in names)}\n"
+        f"FIELDS {' '.join(names)}\nSIZE {' '.join(sizes)}\nTYPE {' '.join(types)}\n"
+        f"COUNT {' '.join('1' for _ in names)}\n"
         f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {'binary' if binary else 'ascii'}\n"
     )
     if binary:
-        rec = np.zeros(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("_", "<u4")] + ([("rgb", "<u4")] if colors is not None else []))
+        rec = np.zeros(
+            n,
+            dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("_", "<u4")]
+            + ([("rgb", "<u4")] if colors is not None else []),
+        )
         rec["x"], rec["y"], rec["z"] = points.T
         if colors is not None:
             rec["rgb"] = _packed(colors)  # the float field's bits
@@ -123,7 +133,13 @@ def test_colours_from_fractions_and_with_alpha():
     assert colors_to_uint8("c", np.array([[0.0, 0.5, 1.0]]), 1).tolist() == [[0, 128, 255]]
     assert colors_to_uint8("c", np.array([[10, 20, 30, 255]], np.uint16), 1).tolist() == [[10, 20, 30]]
     assert colors_to_uint8("c", np.array([[10.0, 200.0, 255.0]]), 1).tolist() == [[10, 200, 255]]
-    for bad in (np.array([[300, 0, 0]]), np.array([[-1.0, 0, 0]]), np.array([[1.5, 2.0, 3.0]]), np.zeros((1, 2)), np.zeros((2, 3))):
+    for bad in (
+        np.array([[300, 0, 0]]),
+        np.array([[-1.0, 0, 0]]),
+        np.array([[1.5, 2.0, 3.0]]),
+        np.zeros((1, 2)),
+        np.zeros((2, 3)),
+    ):
         with pytest.raises(CaptureError, match="c: colours"):
             colors_to_uint8("c", bad, 1)
 
@@ -175,7 +191,9 @@ def test_an_imported_cloud_round_trips_through_the_capture_format(tmp_path, clou
 
 
 def _ply_header(n, fmt="ascii"):
-    return f"ply\nformat {fmt} 1.0\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    return (
+        f"ply\nformat {fmt} 1.0\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    )
 
 
 @pytest.mark.parametrize(
@@ -185,16 +203,41 @@ def _ply_header(n, fmt="ascii"):
         ("scan", b"", r"unknown point-cloud format '\(no suffix\)'"),
         ("e.ply", _ply_header(0).encode(), "e.ply: holds no points"),
         ("g.ply", b"hello world", "not a PLY file"),
-        ("h.ply", b"ply\nformat ascii 1.0\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n3 0 1 2\n", "declares no 'element vertex N'"),
-        ("t.ply", _ply_header(3, "binary_little_endian").encode() + np.zeros(7, np.float32).tobytes(), "t.ply: not a readable PLY"),
+        (
+            "h.ply",
+            b"ply\nformat ascii 1.0\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n3 0 1 2\n",
+            "declares no 'element vertex N'",
+        ),
+        (
+            "t.ply",
+            _ply_header(3, "binary_little_endian").encode() + np.zeros(7, np.float32).tobytes(),
+            "t.ply: not a readable PLY",
+        ),
         ("nan.ply", (_ply_header(2) + "0 0 0\nnan 1 1\n").encode(), "1 of 2 points have non-finite coordinates"),
-        ("c.pcd", b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA binary_compressed\n", "binary_compressed PCD is not supported"),
-        ("t.pcd", b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 5\nDATA binary\n" + bytes(12), "truncated: 5 points need 60 bytes"),
-        ("r.pcd", b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 3\nDATA ascii\n0 0 0\n1 1 1\n", "header says 3 points but the data has 2 rows"),
+        (
+            "c.pcd",
+            b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+            b"WIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA binary_compressed\n",
+            "binary_compressed PCD is not supported",
+        ),
+        (
+            "t.pcd",
+            b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 5\nDATA binary\n" + bytes(12),
+            "truncated: 5 points need 60 bytes",
+        ),
+        (
+            "r.pcd",
+            b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 3\nDATA ascii\n0 0 0\n1 1 1\n",
+            "header says 3 points but the data has 2 rows",
+        ),
         ("f.pcd", b"FIELDS x y\nSIZE 4 4\nTYPE F F\nPOINTS 1\nDATA ascii\n0 0\n", "has no 'z' field"),
         ("p.pcd", b"FIELDS x y z\nSIZE 4 4\nTYPE F F F\nPOINTS 1\nDATA ascii\n0 0 0\n", "as many entries"),
         ("n.pcd", b"just text\n", "no DATA line"),
-        ("nan.pcd", b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 2\nDATA ascii\nnan nan nan\n1 1 1\n", "1 of 2 points have non-finite"),
+        (
+            "nan.pcd",
+            b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 2\nDATA ascii\nnan nan nan\n1 1 1\n",
+            "1 of 2 points have non-finite",
+        ),
         ("e.xyz", b"# only a comment\n", "e.xyz: holds no points"),
         ("four.xyz", b"0 0 0 1\n", "lines have 4 values"),
         ("ragged.xyz", b"0 0 0\n1 1\n", "malformed XYZ text"),

@@ -40,7 +40,9 @@ def test_fused_cloud_lies_on_the_true_surfaces(rec, sequence):
     err = scenes.surface_distance(pc.points)
     assert err.max() < 0.01, f"{layout}: worst point {1000 * err.max():.1f} mm off the surfaces"
     on_sphere = np.abs(np.linalg.norm(pc.points - scenes.SPHERE_CENTRE, axis=1) - scenes.SPHERE_RADIUS) < 0.003
-    assert on_sphere.sum() > 500 and np.all(np.abs(pc.colors[on_sphere].astype(int) - scenes.SPHERE_RGB).max(axis=1) <= 1)
+    assert on_sphere.sum() > 500 and np.all(
+        np.abs(pc.colors[on_sphere].astype(int) - scenes.SPHERE_RGB).max(axis=1) <= 1
+    )
     m = cap.metadata
     assert (m["import"], m["layout"], m["frames"], m["frames_fused"], m["voxel_m"]) == ("rgbd", layout, 12, 12, 0.006)
     assert m["frames_skipped"] == (1 if layout == "tum" else 0), "TUM's extra depth frame has no pose within 20 ms"
@@ -88,7 +90,9 @@ def test_an_imported_sequence_round_trips(rec, tmp_path, suffix):
     assert np.array_equal(back.pointcloud.points, cap.pointcloud.points)
     assert np.array_equal(back.pointcloud.sensor_index, cap.pointcloud.sensor_index)
     assert np.allclose(back.pointcloud.sensor_origins, cap.pointcloud.sensor_origins, atol=1e-6)
-    assert len(back.views) == 3 and back.posture_hint == "supine" and back.metadata == json.loads(json.dumps(cap.metadata))
+    assert (
+        len(back.views) == 3 and back.posture_hint == "supine" and back.metadata == json.loads(json.dumps(cap.metadata))
+    )
 
 
 def test_up_axis_rotates_cloud_poses_and_origins(rec, tmp_path):
@@ -121,7 +125,9 @@ def test_depth_scale_max_depth_and_voxel(rec, tmp_path):
 
 
 def test_tum_intrinsics_default_to_fr1_and_can_be_overridden(tmp_path):
-    rec = scenes.Recording(np.eye(3), 640, 480, scenes.ring_poses(2), [np.ones((480, 640))] * 2, [np.zeros((480, 640, 3), np.uint8)] * 2)
+    rec = scenes.Recording(
+        np.eye(3), 640, 480, scenes.ring_poses(2), [np.ones((480, 640))] * 2, [np.zeros((480, 640, 3), np.uint8)] * 2
+    )
     root = scenes.write_tum(rec, tmp_path / "tum", intrinsics_json=False, orphan_depth=False)
     seq = read_sequence(root)
     fx, fy, cx, cy = TUM_FR1_INTRINSICS
@@ -142,7 +148,11 @@ def test_select_views_spreads_and_keeps_time_order():
 
 def test_voxel_fusion_averages_and_keeps_the_first_frame():
     f = VoxelFusion(0.1)
-    f.add(np.array([[0.01, 0.01, 0.01], [0.05, 0.05, 0.05], [0.55, 0, 0]]), np.array([[0, 0, 0], [100, 100, 100], [9, 9, 9]], np.uint8), 3)
+    f.add(
+        np.array([[0.01, 0.01, 0.01], [0.05, 0.05, 0.05], [0.55, 0, 0]]),
+        np.array([[0, 0, 0], [100, 100, 100], [9, 9, 9]], np.uint8),
+        3,
+    )
     f.add(np.array([[0.03, 0.03, 0.03], [-0.05, 0, 0]]), np.array([[200, 200, 200], [1, 2, 3]], np.uint8), 4)
     f._merge()
     f.add(np.array([[0.55, 0.01, 0.0]]), np.array([[11, 11, 11]], np.uint8), 5)
@@ -178,20 +188,53 @@ def _plain(rec, tmp_path):
     "damage, message",
     [
         (lambda r: (r / "depth" / "000003.png").unlink(), r"color/000003: has no matching depth image"),
-        (lambda r: (r / "poses.txt").write_text("\n".join((r / "poses.txt").read_text().splitlines()[:-1])), "has 11 poses but there are 12 frames"),
-        (lambda r: _png(r / "depth" / "000002.png", np.zeros((48, 64), np.uint8)), r"depth/000002.png: a depth image must be a 16-bit single-channel PNG"),
-        (lambda r: (r / "depth" / "000005.png").write_bytes(b"garbage"), r"depth/000005.png: not a readable depth image"),
-        (lambda r: _png(r / "depth" / "000004.png", np.zeros((10, 10), np.uint16)), r"depth/000004.png: is 10x10, expected 64x48"),
-        (lambda r: _png(r / "color" / "000001.png", np.zeros((24, 32, 3), np.uint8)), "colour must be registered to depth"),
-        (lambda r: (r / "intrinsics.json").write_text('{"fx": 50, "fy": 50, "cx": 31.5}'), r"intrinsics.json: missing required key 'cy'"),
-        (lambda r: (r / "intrinsics.json").write_text('{"fx": -5, "fy": 50, "cx": 1, "cy": 1}'), r"'fx' must be positive"),
-        (lambda r: (r / "intrinsics.json").write_text('{"fx": 50, "fy": 50, "cx": 1, "cy": 1, "width": 640}'), r"says 640x"),
+        (
+            lambda r: (r / "poses.txt").write_text("\n".join((r / "poses.txt").read_text().splitlines()[:-1])),
+            "has 11 poses but there are 12 frames",
+        ),
+        (
+            lambda r: _png(r / "depth" / "000002.png", np.zeros((48, 64), np.uint8)),
+            r"depth/000002.png: a depth image must be a 16-bit single-channel PNG",
+        ),
+        (
+            lambda r: (r / "depth" / "000005.png").write_bytes(b"garbage"),
+            r"depth/000005.png: not a readable depth image",
+        ),
+        (
+            lambda r: _png(r / "depth" / "000004.png", np.zeros((10, 10), np.uint16)),
+            r"depth/000004.png: is 10x10, expected 64x48",
+        ),
+        (
+            lambda r: _png(r / "color" / "000001.png", np.zeros((24, 32, 3), np.uint8)),
+            "colour must be registered to depth",
+        ),
+        (
+            lambda r: (r / "intrinsics.json").write_text('{"fx": 50, "fy": 50, "cx": 31.5}'),
+            r"intrinsics.json: missing required key 'cy'",
+        ),
+        (
+            lambda r: (r / "intrinsics.json").write_text('{"fx": -5, "fy": 50, "cx": 1, "cy": 1}'),
+            r"'fx' must be positive",
+        ),
+        (
+            lambda r: (r / "intrinsics.json").write_text('{"fx": 50, "fy": 50, "cx": 1, "cy": 1, "width": 640}'),
+            r"says 640x",
+        ),
         (lambda r: (r / "intrinsics.json").write_text("[1, 2]"), "expected a JSON object"),
         (lambda r: (r / "intrinsics.json").unlink(), "needs the file intrinsics.json"),
         (lambda r: (r / "poses.txt").write_text("1 2 3\n" * 12), r"poses.txt:1: expected 16 numbers"),
-        (lambda r: (r / "poses.txt").write_text(" ".join(["2"] * 12 + ["0", "0", "0", "1"]) + "\n" * 12), "not orthonormal"),
+        (
+            lambda r: (r / "poses.txt").write_text(" ".join(["2"] * 12 + ["0", "0", "0", "1"]) + "\n" * 12),
+            "not orthonormal",
+        ),
         (lambda r: (r / "poses.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 x\n"), r"'x' is not a number"),
-        (lambda r: [p.write_bytes(cv2.imencode(".png", np.zeros((48, 64), np.uint16))[1].tobytes()) for p in (r / "depth").iterdir()], "no valid depth"),
+        (
+            lambda r: [
+                p.write_bytes(cv2.imencode(".png", np.zeros((48, 64), np.uint16))[1].tobytes())
+                for p in (r / "depth").iterdir()
+            ],
+            "no valid depth",
+        ),
         (lambda r: (r / "timestamps.txt").write_text("0\n1\n"), "has 2 timestamps but there are 12 frames"),
     ],
 )
@@ -206,9 +249,15 @@ def test_bad_plain_sequences_are_named(rec, tmp_path, damage, message):
     "damage, message",
     [
         (lambda r: (r / "groundtruth.txt").unlink(), "needs groundtruth.txt"),
-        (lambda r: (r / "groundtruth.txt").write_text("1 2 3\n"), r"groundtruth.txt:1: expected 'timestamp tx ty tz qx qy qz qw'"),
+        (
+            lambda r: (r / "groundtruth.txt").write_text("1 2 3\n"),
+            r"groundtruth.txt:1: expected 'timestamp tx ty tz qx qy qz qw'",
+        ),
         (lambda r: (r / "groundtruth.txt").write_text("1305031102.0 0 0 0 0 0 0 3\n"), "norm 3.000"),
-        (lambda r: (r / "groundtruth.txt").write_text("5.0 0 0 0 0 0 0 1\n"), "none of the 13 depth frames has a colour image and a groundtruth pose within 20 ms"),
+        (
+            lambda r: (r / "groundtruth.txt").write_text("5.0 0 0 0 0 0 0 1\n"),
+            "none of the 13 depth frames has a colour image and a groundtruth pose within 20 ms",
+        ),
         (lambda r: (r / "rgb.txt").write_text("1305031102.0\n"), r"rgb.txt:1: expected 'timestamp filename'"),
         (lambda r: (r / "depth.txt").write_text("# nothing\n"), "depth.txt: lists no images"),
         (lambda r: (r / "rgb.txt").write_text("1305031102.005 rgb/missing.png\n"), r"rgb/missing.png: file is missing"),

@@ -1,9 +1,19 @@
+import json
+
 import numpy as np
 import pytest
 from scipy.optimize import minimize_scalar
 
 from pipeline.registration.config import ICPConfig
-from pipeline.registration.icp import CloudIndex, depth_icp, depth_update, huber_weights, icp_objective
+from pipeline.registration.icp import (
+    CloudIndex,
+    ICPResult,
+    ViewICP,
+    depth_icp,
+    depth_update,
+    huber_weights,
+    icp_objective,
+)
 
 
 @pytest.mark.parametrize("seed", range(8))
@@ -21,7 +31,12 @@ def test_closed_form_update_minimises_the_objective(seed):
     lam, delta0 = rng.uniform(0, 5), rng.normal(0, 0.02)
     dmin, dmax = (-0.05, 0.05) if clipped else (-0.5, 0.5)
     got = depth_update(c, e, w, lam, delta0, dmin, dmax)
-    brute = minimize_scalar(lambda d: icp_objective(d, c, e, w, lam, delta0), bounds=(dmin, dmax), method="bounded", options={"xatol": 1e-10})
+    brute = minimize_scalar(
+        lambda d: icp_objective(d, c, e, w, lam, delta0),
+        bounds=(dmin, dmax),
+        method="bounded",
+        options={"xatol": 1e-10},
+    )
     assert got == pytest.approx(brute.x, abs=1e-6)
     assert dmin <= got <= dmax
     assert (got == dmin) == clipped, "odd seeds exercise the clip, even seeds an interior minimum"
@@ -79,3 +94,39 @@ def test_a_view_without_matches_or_at_the_limit_is_flagged():
     assert lost.to_json()["rms_before_m"] is None and lost.to_json()["rms_after_m"] is None, "JSON has no NaN"
     assert "ran into the limit" in ICPResult(config.delta_max, 5, True, 500, 0.05, 0.04).failure(config)
     assert ICPResult(-0.06, 7, True, 500, 0.03, 0.01).failure(config) is None
+
+
+def test_a_view_entry_reads_back_as_result_json_holds_it():
+    """The entry's keys and values are result.json's (docs/conventions.md); an unmeasured residual is null."""
+    entry = ViewICP(
+        ICPResult(
+            delta=-0.031,
+            iterations=7,
+            converged=True,
+            correspondences=420,
+            rms_before=float("nan"),
+            rms_after=0.004,
+            vertices=800,
+        ),
+        used=False,
+    )
+    doc = json.loads(json.dumps(entry.to_json(), allow_nan=False))
+    assert doc == {
+        "delta_m": -0.031,
+        "iterations": 7,
+        "converged": True,
+        "correspondences": 420,
+        "vertices": 800,
+        "rms_before_m": None,
+        "rms_after_m": 0.004,
+        "used": False,
+    }
+    back = ViewICP.from_json(doc)
+    assert back.used is False and np.isnan(back.outcome.rms_before) and back.to_json() == doc
+
+
+@pytest.mark.parametrize("change", [{"used": None}, {"used": "yes"}, {"delta_m": "far"}, {"iterations": None}])
+def test_a_malformed_view_entry_is_refused(change):
+    doc = {**ViewICP(ICPResult(0.0, 1, True, 50, 0.01, 0.01, 100), used=True).to_json(), **change}
+    with pytest.raises((TypeError, ValueError)):
+        ViewICP.from_json(doc)

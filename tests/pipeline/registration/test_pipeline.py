@@ -33,7 +33,7 @@ def test_result_has_targets_skeleton_and_timings(supine_result):
     r = supine_result
     assert r.posture == "supine" and r.body_model == "anny" and r.simulation
     assert {"priors", "icp", "segmentation", "prior_fit", "fitting", "anatomy", "guidance"} <= set(r.timings)
-    assert len(r.icp) == 8 and all(abs(v["delta_m"]) < 0.25 for v in r.icp.values())
+    assert len(r.icp) == 8 and all(abs(v.outcome.delta) < 0.25 and v.used for v in r.icp.values())
     assert {t.plane for t in r.targets} >= {"plax", "psax", "a4c", "sc4c", "ssn"}
     assert all(t.on_surface for t in r.targets if t.plane in ("plax", "psax", "sc4c", "ssn"))
 
@@ -102,12 +102,13 @@ def test_a_view_the_icp_cannot_place_is_left_out(supine_case, tmp_path):
     priors = supine_case.capture.priors[:3] + (moved,) + supine_case.capture.priors[4:]
     result = register(dataclasses.replace(supine_case.capture, priors=priors))
     assert any(w.startswith(f"view {moved.view} left out") for w in result.warnings), result.warnings
-    assert result.icp[moved.view]["used"] is False
-    assert all(v["used"] for k, v in result.icp.items() if k != moved.view)
+    assert result.icp[moved.view].used is False
+    assert all(v.used for k, v in result.icp.items() if k != moved.view)
     assert torso_surface_distance(result.body, supine_case.scene.body) < 0.012, "the other seven views carry the fit"
     path = result.save(tmp_path / "res")
     doc = json.loads((path / "result.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in result.json"))
     assert doc["icp"][moved.view]["used"] is False
+    assert {v: e.to_json() for v, e in load_result(path).icp.items()} == doc["icp"], "read back as written"
 
 
 def test_a_bed_without_a_patient_is_refused(supine_case):
@@ -118,7 +119,9 @@ def test_a_bed_without_a_patient_is_refused(supine_case):
 
 
 def test_priors_without_a_torso_are_named(supine_case):
-    headless = tuple(dataclasses.replace(p, part_labels=np.zeros_like(p.part_labels)) for p in supine_case.capture.priors)
+    headless = tuple(
+        dataclasses.replace(p, part_labels=np.zeros_like(p.part_labels)) for p in supine_case.capture.priors
+    )
     with pytest.raises(RegistrationError, match="view 000: its prior has no upper_torso/lower_torso vertices"):
         register(dataclasses.replace(supine_case.capture, priors=headless))
 

@@ -8,17 +8,17 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from pipeline.body import load_body_model
+from pipeline.body import JOINT_NAMES, load_body_model
 from pipeline.capture import Capture
 from pipeline.postures import classify_posture
-from pipeline.body import JOINT_NAMES
 from pipeline.registration.posture_search import search_posture
 from pipeline.synthetic.generate import preset, synthesize
 from pipeline.synthetic.scene import OBJECT_INDEX, SceneConfig
 
 pytestmark = pytest.mark.slow
 
-#: (posture, seed, scene): a lying patient among clutter, a seated one beside a bystander, one standing in an empty room.
+#: (posture, seed, scene): a lying patient among clutter, a seated one beside a bystander,
+#: one standing in an empty room.
 CASES = {
     "supine": ("supine", 4, SceneConfig(clutter=("table", "monitor", "person"))),
     "seated": ("seated", 3, SceneConfig(clutter=("person", "table"))),

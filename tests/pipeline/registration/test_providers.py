@@ -43,5 +43,7 @@ def test_a_deployment_registers_its_own_provider(supine_case, anny):
     register_provider("sam3d_body", lambda _body: CapturePriors())
     assert provider_names() == ("capture", "pointcloud", "sam3d_body")
     assert isinstance(get_provider("sam3d_body", supine_case.capture, anny), CapturePriors)
-    with pytest.raises(RegistrationError, match=r"unknown prior provider 'magic'; available: auto, capture, pointcloud, sam3d_body"):
+    with pytest.raises(
+        RegistrationError, match=r"unknown prior provider 'magic'; available: auto, capture, pointcloud, sam3d_body"
+    ):
         get_provider("magic", supine_case.capture, anny)

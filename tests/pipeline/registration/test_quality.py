@@ -16,7 +16,9 @@ pytestmark = pytest.mark.slow
 
 
 def _moved(body: PosedBody, R: np.ndarray, t: np.ndarray, about: np.ndarray) -> PosedBody:
-    return dataclasses.replace(body, vertices=(body.vertices - about) @ R.T + about + t, joints=(body.joints - about) @ R.T + about + t)
+    return dataclasses.replace(
+        body, vertices=(body.vertices - about) @ R.T + about + t, joints=(body.joints - about) @ R.T + about + t
+    )
 
 
 def _inputs(body_registrations, posture="supine"):

@@ -27,9 +27,13 @@ def test_majority_vote_with_inverse_distance_weights():
 
 def test_far_points_stay_unlabelled_and_ineligible_points_too():
     verts = np.zeros((5, 3))
-    seg = segment_points(np.array([[0.0, 0, 0.01], [0.0, 0, 0.5]]), [_prior(verts, np.full(5, 2))], SegmentationConfig())
+    seg = segment_points(
+        np.array([[0.0, 0, 0.01], [0.0, 0, 0.5]]), [_prior(verts, np.full(5, 2))], SegmentationConfig()
+    )
     assert list(seg.labels) == [2, -1]
-    seg = segment_points(np.array([[0.0, 0, 0.01]]), [_prior(verts, np.full(5, 2))], SegmentationConfig(), eligible=np.array([False]))
+    seg = segment_points(
+        np.array([[0.0, 0, 0.01]]), [_prior(verts, np.full(5, 2))], SegmentationConfig(), eligible=np.array([False])
+    )
     assert seg.labels[0] == -1
 
 
@@ -56,7 +60,9 @@ def test_segmentation_agrees_with_ground_truth_on_the_torso(body_registrations, 
     assert first_pass >= 0.85 and final >= 0.90 and final > first_pass, (first_pass, final)
     labels = reg.point_labels
     torso_labelled = np.isin(labels, [PART_INDEX["upper_torso"], PART_INDEX["lower_torso"]])
-    _, dist, _ = trimesh.proximity.closest_point(case.scene.body.trimesh(), case.capture.pointcloud.points[torso_labelled])
+    _, dist, _ = trimesh.proximity.closest_point(
+        case.scene.body.trimesh(), case.capture.pointcloud.points[torso_labelled]
+    )
     assert np.mean(dist < 0.02) > 0.95, "what is labelled torso lies on the patient"
     # Nothing on the mattress or the floor is labelled (the pillow beside the head may be).
     mattress_top = case.config.bed.mattress_top

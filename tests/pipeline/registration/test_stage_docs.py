@@ -1,4 +1,4 @@
-"""The stage numbers in the registration's module docstrings follow its running order, as docs/registration.md lists it."""
+"""The stage numbers in the registration's module docstrings follow its running order (docs/registration.md)."""
 
 from __future__ import annotations
 

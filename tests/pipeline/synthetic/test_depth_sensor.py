@@ -4,12 +4,17 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-import trimesh
 
 from pipeline.synthetic.depth_sensor import DepthSensorConfig, depth_camera_pose, simulate_frame
 
-CLEAN = DepthSensorConfig(noise_base=0.0, noise_quadratic=0.0, grazing_start_deg=89.0, grazing_end_deg=90.0,
-                          edge_dropout=0.0, flying_pixels=0.0)  # fmt: skip
+CLEAN = DepthSensorConfig(
+    noise_base=0.0,
+    noise_quadratic=0.0,
+    grazing_start_deg=89.0,
+    grazing_end_deg=90.0,
+    edge_dropout=0.0,
+    flying_pixels=0.0,
+)
 
 
 def _frame(case, config, seed=0):
@@ -65,7 +70,9 @@ def test_grazing_surfaces_drop_out(case):
     _, wide = _frame(case, CLEAN)
     _, _, inc_all = _true_ranges(case.scene, T[:3, 3], wide.points.astype(np.float64)[::3])
     assert np.nanmean(inc_all > 40) > 0.05, "the room has surfaces seen obliquely"
-    assert np.nanmean(inc > 40) < 0.02, "beyond the grazing limit nothing comes back"  # smooth body normals differ a little
+    assert np.nanmean(inc > 40) < 0.02, (
+        "beyond the grazing limit nothing comes back"
+    )  # smooth body normals differ a little
 
 
 def test_silhouette_edges_drop_out_and_fly(case):

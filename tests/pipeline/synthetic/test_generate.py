@@ -108,7 +108,7 @@ def test_cameras_stand_at_eye_height_around_the_bed(small_case):
 
 
 def test_prior_depth_bias_matches_the_configuration():
-    """Measured from the meshes: the pelvis of each prior, back in W, is displaced along the optical axis by the bias."""
+    """Measured from the meshes: each prior's pelvis, back in W, is displaced along the optical axis by the bias."""
     offsets = []
     for seed in range(4):
         case = synthesize(preset("small", seed=100 + seed))

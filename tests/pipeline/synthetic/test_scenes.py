@@ -15,7 +15,7 @@ from pipeline.postures import FAMILIES, POSTURES, SUPPORTS, classify_posture
 from pipeline.synthetic.generate import preset, simulate_patient, synthesize, write_case
 from pipeline.synthetic.headset import view_direction
 from pipeline.synthetic.postures import POSTURE_SPECS
-from pipeline.synthetic.scene import CLUTTER_ITEMS, OBJECT_INDEX, SHEET, PILLOW, UPHOLSTERY, SceneConfig
+from pipeline.synthetic.scene import CLUTTER_ITEMS, OBJECT_INDEX, PILLOW, SHEET, UPHOLSTERY, SceneConfig
 
 UP = np.array([0.0, 0.0, 1.0])
 HAS_SENSOR_FIELDS = {"sensor_origins", "sensor_index"} <= {f.name for f in fields(PointCloud)}
@@ -85,7 +85,10 @@ def test_each_posture_rests_on_its_support_without_penetrating_it(patient):
     support = SUPPORTS[posture]
     if support == "bed":
         bed = scene.support["bed"]
-        sheet, pillow = scene.object_mask("bed") & (scene.material == SHEET), scene.object_mask("bed") & (scene.material == PILLOW)
+        sheet, pillow = (
+            scene.object_mask("bed") & (scene.material == SHEET),
+            scene.object_mask("bed") & (scene.material == PILLOW),
+        )
         if posture == "semi_recumbent":  # each section along its own normal
             c = scene.mesh.triangles_center
             flat = sheet & (c[:, 0] < bed["hinge"][0] + 0.15) & (c[:, 2] <= bed["mattress_top"] + 1e-6)
@@ -130,7 +133,9 @@ def test_semi_recumbent_raises_the_back_section_under_the_back():
     hinge, n = np.array(bed["hinge"]), np.array(bed["back_section_normal"])
     raised = (tri.mean(axis=1)[:, 0] > hinge[0] + 0.1) & (np.abs(normals @ n) > 0.99)
     assert raised.sum() > 500, "the back section's top is a surface tilted to the head-of-bed angle"
-    assert tri[raised][..., 2].max() > bed["mattress_top"] + 0.5 * bed["back_section_length"] * math.sin(math.radians(angle))
+    assert tri[raised][..., 2].max() > bed["mattress_top"] + 0.5 * bed["back_section_length"] * math.sin(
+        math.radians(angle)
+    )
     # The back rests on it at the buttocks and at the upper back (sunk 15 mm into the mattress).
     for part in ("upper_torso", "lower_torso"):
         depth = ((scene.body.vertices[scene.body.part_mask(part)] - hinge) @ n).min()
@@ -145,7 +150,12 @@ def one_sided():
 def _azimuths(case, direction):
     c = case.scene.torso_center
     base = math.atan2(direction[1], direction[0])
-    return np.degrees([(math.atan2(T[1, 3] - c[1], T[0, 3] - c[0]) - base + math.pi) % (2 * math.pi) - math.pi for T in case.true_poses])
+    return np.degrees(
+        [
+            (math.atan2(T[1, 3] - c[1], T[0, 3] - c[0]) - base + math.pi) % (2 * math.pi) - math.pi
+            for T in case.true_poses
+        ]
+    )
 
 
 def _body_points_facing(case, direction):
@@ -237,7 +247,9 @@ def test_a_seated_patient_is_seen_off_the_bed(seated):
     pts = case.capture.pointcloud.points.astype(np.float64)
     on_body = case.point_labels >= 0
     assert on_body.sum() > 500
-    assert not _inside_bed_footprint(case.scene, pts[on_body][:, :2], margin=-0.05).any(), "the patient's points are off the bed"
+    assert not _inside_bed_footprint(case.scene, pts[on_body][:, :2], margin=-0.05).any(), (
+        "the patient's points are off the bed"
+    )
     assert (case.point_objects == OBJECT_INDEX["seat"]).sum() > 50, "the chair is seen"
     bed = case.point_objects == OBJECT_INDEX["bed"]
     assert bed.sum() > 200 and np.all(case.point_labels[bed] == -1), "the empty bed is seen, and is not the patient"
@@ -247,7 +259,11 @@ def test_a_seated_patient_is_seen_off_the_bed(seated):
 def test_a_standing_patient_may_have_no_bed_in_the_room():
     config = replace(_config("standing", seed=1), scene=SceneConfig(bed=False))
     _, scene = simulate_patient(config, np.random.default_rng(config.seed))
-    assert not scene.object_mask("bed").any() and scene.support == {"type": "floor", "floor_z": 0.0, "bed": {"present": False}}
+    assert not scene.object_mask("bed").any() and scene.support == {
+        "type": "floor",
+        "floor_z": 0.0,
+        "bed": {"present": False},
+    }
     assert classify_posture(_joints(scene.body), UP) == "standing"
 
 
@@ -287,14 +303,21 @@ def test_scene_options_reach_the_ground_truth_and_metadata(seated, tmp_path):
     cap = load_capture(path)
     assert cap.is_simulation and cap.posture_hint == "seated"
     sim = cap.metadata["simulation"]
-    assert "SIMULATION" in sim["notice"] and sim["support"] == "chair" and sim["scene"]["clutter"] == ["person", "table"]
+    assert (
+        "SIMULATION" in sim["notice"] and sim["support"] == "chair" and sim["scene"]["clutter"] == ["person", "table"]
+    )
     subject = json.loads(read_ground_truth(path, "subject.json"))
     assert subject["posture"] == "seated" and subject["support"]["type"] == "chair"
-    assert subject["scene"]["views"] == "headset" and {i["item"] for i in subject["scene"]["items"]} == {"person", "table"}
+    assert subject["scene"]["views"] == "headset" and {i["item"] for i in subject["scene"]["items"]} == {
+        "person",
+        "table",
+    }
     assert subject["config"]["scene"]["clutter"] == ["person", "table"]
     assert len(subject["true_sensor_origins"]) == len(seated.true_poses)
     if HAS_SENSOR_FIELDS:
         assert np.array_equal(cap.pointcloud.sensor_index, seated.sensor_index)
     for v in cap.views:
         corner = v.image[:40, :150].astype(int)
-        assert ((corner[..., 0] > 200) & (corner[..., 1] > 150) & (corner[..., 2] < 80)).sum() > 50, "SIMULATION burnt in"
+        assert ((corner[..., 0] > 200) & (corner[..., 1] > 150) & (corner[..., 2] < 80)).sum() > 50, (
+            "SIMULATION burnt in"
+        )
