@@ -33,7 +33,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.body import JOINT_NAMES, BodyModel, BodyParams
 from pipeline.body.ik import limb_pose
-from pipeline.postures import FAMILIES, LYING_POSTURES, POSTURES, classify_posture, support_frame
+from pipeline.postures import FAMILIES, LYING_POSTURES, POSTURES, classify_posture
 from pipeline.registration.config import SearchConfig
 from pipeline.registration.errors import RegistrationError
 from pipeline.registration.fitting import (
@@ -50,7 +50,7 @@ from pipeline.registration.fitting import (
     fit,
 )
 from pipeline.registration.icp import estimate_normals
-from pipeline.registration.scene_analysis import Plane, Support, analyse_support
+from pipeline.registration.scene_analysis import Support, analyse_support, within_outline
 from pipeline.registration.visibility import VisibilityTerms, solid_mask, visibility_terms
 
 
@@ -149,18 +149,6 @@ def _on_large_planes(points: np.ndarray, normals: np.ndarray, rng: np.random.Gen
     return on_plane
 
 
-def _within_outline(points: np.ndarray, plane: Plane, inliers: np.ndarray, cell: float = 0.05) -> np.ndarray:
-    """(N,) bool: points whose projection onto ``plane`` falls on its occupied cells (dilated by one)."""
-    if len(inliers) == 0:
-        return np.zeros(len(points), dtype=bool)
-    basis = support_frame(np.array([1.0, 0.0, 0.0]) if abs(plane.normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0]), plane.normal)[:, :2]
-    lo = (inliers @ basis).min(axis=0) - 2 * cell
-    occupied = set(map(tuple, np.floor((inliers @ basis - lo) / cell).astype(int)))
-    grown = {(i + di, j + dj) for i, j in occupied for di in (-1, 0, 1) for dj in (-1, 0, 1)}
-    cells = np.floor((points @ basis - lo) / cell).astype(int)
-    return np.array([(i, j) in grown for i, j in cells], dtype=bool)
-
-
 def find_patient(
     points: np.ndarray,
     support: Support,
@@ -190,7 +178,7 @@ def find_patient(
             if plane is support.floor:
                 keep &= h > -0.05
             else:  # below a bed's top, inside its outline: the mattress' sides and the frame
-                keep &= ~((h < 0.012) & _within_outline(points, plane, points[(np.abs(h) < 0.01) & flat]))
+                keep &= ~((h < 0.012) & within_outline(points, plane, points[(np.abs(h) < 0.01) & flat]))
     keep &= ~_on_large_planes(points, normals, rng)
     idx = np.flatnonzero(keep)
     if len(idx) > 60_000:
@@ -223,7 +211,9 @@ def _template(body: BodyModel, configuration: str) -> BodyParams:
     family = FAMILIES[configuration]
     params = body.default_params()
     rest = body.posed(params)
-    params.pose = torch.as_tensor(limb_pose(rest.joints, {k: np.asarray(v) for k, v in family.segments.items()}), dtype=params.pose.dtype)[None]
+    params.pose = torch.as_tensor(
+        limb_pose(rest.joints, {k: np.asarray(v) for k, v in family.segments.items()}), dtype=params.pose.dtype
+    )[None]
     R = torch.as_tensor(family.R_support_body, dtype=params.global_orient.dtype)[None]
     return params.with_transform(R, torch.zeros(1, 3, dtype=params.translation.dtype))
 
@@ -231,7 +221,9 @@ def _template(body: BodyModel, configuration: str) -> BodyParams:
 def _rigid_align(
     vertices: np.ndarray, normals: np.ndarray, patient: np.ndarray, ptree: cKDTree, sensor: np.ndarray, iterations: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(R, t) moving a template rigidly onto the patient: trimmed ICP both ways (visible vertices → points, points → vertices).
+    """(R, t) moving a template rigidly onto the patient: trimmed ICP both ways.
+
+    Visible vertices are pulled onto points, and points onto vertices.
 
     Cheap (no body-model evaluation), so every hypothesis is compared where it fits best rather
     than where its template happened to land. Hand-written: a dozen lines of Kabsch, where a
@@ -286,7 +278,9 @@ def _statures(body: BodyModel) -> tuple[np.ndarray, np.ndarray] | None:
     return grid, (z.amax(1) - z.amin(1)).double().numpy()
 
 
-def _sized(body: BodyModel, h: Hypothesis, patient: np.ndarray, statures: tuple[np.ndarray, np.ndarray] | None) -> BodyParams:
+def _sized(
+    body: BodyModel, h: Hypothesis, patient: np.ndarray, statures: tuple[np.ndarray, np.ndarray] | None
+) -> BodyParams:
     """The hypothesis' body with its height coefficient set so that its extent along its own cranial
     axis matches the patient's (within ±12 %: a partial scan understates it), pelvis kept in place."""
     params = h.params.detach()
@@ -303,8 +297,16 @@ def _sized(body: BodyModel, h: Hypothesis, patient: np.ndarray, statures: tuple[
     return params
 
 
-def _refine(body: BodyModel, params: BodyParams, patient: np.ndarray, normals: np.ndarray, toward_sensor: np.ndarray,
-            support: Support, rng: np.random.Generator, config: SearchConfig) -> BodyParams:  # fmt: skip
+def _refine(
+    body: BodyModel,
+    params: BodyParams,
+    patient: np.ndarray,
+    normals: np.ndarray,
+    toward_sensor: np.ndarray,
+    support: Support,
+    rng: np.random.Generator,
+    config: SearchConfig,
+) -> BodyParams:
     """A short unlabelled fit both ways: visible model onto the scan, scan onto the model.
 
     A lying start is kept on its support plane (neither sunk into it nor floating above it).
@@ -402,7 +404,14 @@ def search_posture(
         toward_sensor /= np.linalg.norm(toward_sensor)
         params = _sized(body, h, patient, statures)
         v = body.posed(params).vertices
-        R, t = _rigid_align(v[keep], _normals(body, v)[keep], patient, ptree, origins[candidates[ci]].mean(axis=0), config.rigid_iterations)
+        R, t = _rigid_align(
+            v[keep],
+            _normals(body, v)[keep],
+            patient,
+            ptree,
+            origins[candidates[ci]].mean(axis=0),
+            config.rigid_iterations,
+        )
         normals = estimate_normals(patient, ptree, config.refine_normal_neighbours)
         params = _refine(body, _moved(params, R, t), patient, normals, toward_sensor, support, rng, config)
         v = body.posed(params).vertices
@@ -420,9 +429,14 @@ def search_posture(
 #: and the two lateral decubitus layouts. The posture itself is read from the fitted joints.
 _CONFIGURATIONS: tuple[str, ...] = ("standing", "seated", "left_lateral", "right_lateral")
 _HINTED: dict[str, tuple[str, ...]] = {
-    "supine": ("standing",), "prone": ("standing",), "standing": ("standing",), "seated": ("seated",),
-    "semi_recumbent": ("seated", "standing"), "left_lateral": ("left_lateral",), "right_lateral": ("right_lateral",),
-}  # fmt: skip
+    "supine": ("standing",),
+    "prone": ("standing",),
+    "standing": ("standing",),
+    "seated": ("seated",),
+    "semi_recumbent": ("seated", "standing"),
+    "left_lateral": ("left_lateral",),
+    "right_lateral": ("right_lateral",),
+}
 _TEMPLATE_VERTICES = 3000  # vertices used while hypotheses are aligned and scored (a random subset)
 
 
@@ -436,7 +450,9 @@ def _template_subset(body: BodyModel) -> np.ndarray:
     return np.sort(np.random.default_rng(0).choice(n, min(n, _TEMPLATE_VERTICES), replace=False))
 
 
-def _orientations(patient: np.ndarray, up: np.ndarray, config: SearchConfig, posture_hint: str | None) -> list[np.ndarray]:
+def _orientations(
+    patient: np.ndarray, up: np.ndarray, config: SearchConfig, posture_hint: str | None
+) -> list[np.ndarray]:
     """Body orientations (R_world_body) to try: the cranial axis along the patient's long axis (both
     ways) or along ``up``, each rolled about itself in ``config.headings`` steps.
 

@@ -11,8 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import binary_dilation
 
-from pipeline.registration.errors import RegistrationError
+from pipeline.postures import support_frame
 
 
 @dataclass(frozen=True)
@@ -65,31 +66,6 @@ def ransac_horizontal_plane(
     return Plane(normal=n, offset=float(n @ centroid), inliers=len(inl))
 
 
-def find_bed_plane(points: np.ndarray, rng: np.random.Generator, max_points: int = 30_000, min_fraction: float = 0.03) -> Plane:
-    """The mattress: the largest near-horizontal plane standing above the floor.
-
-    Raises:
-        RegistrationError: when the cloud shows no horizontal support surface.
-    """
-    sample = points if len(points) <= max_points else points[rng.choice(len(points), max_points, replace=False)]
-    planes: list[Plane] = []
-    rest = sample
-    for _ in range(3):  # floor, mattress, maybe a shelf: a few planes are enough
-        plane = ransac_horizontal_plane(rest, rng)
-        if plane is None or plane.inliers < min_fraction * len(sample):
-            break
-        planes.append(plane)
-        rest = rest[np.abs(plane.height(rest)) >= 0.02]
-    planes = [p for p in planes if spans(sample[np.abs(p.height(sample)) < 0.01], 1.2, 0.5)]
-    if not planes:
-        raise RegistrationError("no bed or floor plane found in the point cloud: is +z of the world frame up?")
-    # The mattress stands well above the floor; among such planes it is the largest (a patient's
-    # flat front can form a smaller, higher one).
-    floor = min(p.offset for p in planes)
-    raised = [p for p in planes if p.offset > floor + 0.25] or planes
-    return max(raised, key=lambda p: p.inliers)
-
-
 @dataclass(frozen=True, eq=False)
 class Support:
     """What the patient rests on.
@@ -107,29 +83,37 @@ class Support:
     floor: Plane | None = None
 
 
-def analyse_support(points: np.ndarray, rng: np.random.Generator, min_fraction: float = 0.03, max_tilt_deg: float = 30.0) -> Support:
+def analyse_support(
+    points: np.ndarray, rng: np.random.Generator, min_fraction: float = 0.03, max_tilt_deg: float = 30.0
+) -> Support:
     """Floor and raised support planes of the scene (RANSAC), or none.
 
     The floor is the lowest large near-horizontal plane; a bed (or another raised surface) is a
     large one at least 25 cm above it. Planes may tilt up to ``max_tilt_deg`` from W's +z (a
-    handheld or tripod sensor is rarely level); the support's normal is then the scene's up. Which of them carries the patient is decided later, from
-    where the patient's points are.
+    handheld or tripod sensor is rarely level); the support's normal is then the scene's up.
+    Which of them carries the patient is decided later, from where the patient's points are.
+
+    A plane is a support only if its points cover a support's area (:func:`is_support`), and a
+    raised one only if it is level with the floor: a tilted plane can slice a lying patient
+    along their front, and taken as the bed it would turn the patient's own surface into
+    support and tilt the scene's up by the slope of their body (seen on real scans).
     """
     sample = points if len(points) <= 30_000 else points[rng.choice(len(points), 30_000, replace=False)]
-    planes: list[Plane] = []
+    planes: list[tuple[Plane, float]] = []  # (plane, level: its inliers' mean height in W)
     rest = sample
     for _ in range(3):
         plane = ransac_horizontal_plane(rest, rng, max_tilt_deg=max_tilt_deg)
         if plane is None or plane.inliers < min_fraction * len(sample):
             break
         rest = rest[np.abs(plane.height(rest)) >= 0.02]
-        # A support spans a bed's or a floor's area; a person's flat chest or back does not.
-        if spans(sample[np.abs(plane.height(sample)) < 0.01], 1.0, 0.5):
-            planes.append(plane)
+        inliers = sample[np.abs(plane.height(sample)) < 0.01]
+        if is_support(plane, inliers):
+            planes.append((plane, float(inliers[:, 2].mean())))
     if not planes:
         return Support("none", None, np.array([0.0, 0.0, 1.0]))
-    floor = min(planes, key=lambda p: p.offset)
-    raised = [p for p in planes if p.offset > floor.offset + 0.25]
+    floor, floor_level = min(planes, key=lambda pl: pl[1])
+    level_with_floor = np.cos(np.radians(RAISED_MAX_TILT_DEG))
+    raised = [p for p, level in planes if level > floor_level + 0.25 and p.normal @ floor.normal > level_with_floor]
     bed = max(raised, key=lambda p: p.inliers) if raised else None
     # Kept as the floor only if it is really the lowest thing: points far below it mean it is a table top.
     below = float(np.mean(floor.height(sample) < -0.1))
@@ -139,19 +123,84 @@ def analyse_support(points: np.ndarray, rng: np.random.Generator, min_fraction: 
     return Support("floor" if floor_plane is not None else "bed", floor, floor.normal, floor_plane)
 
 
+SUPPORT_MIN_AREA = (
+    0.6  # m² covered by a support's inliers (5 cm cells); slices through a body cover ≤ 0.45 on real scans
+)
+RAISED_MAX_TILT_DEG = 10.0  # a raised support (bed, table) is level with the floor; a slice through a body is not
+
+
+def is_support(plane: Plane, inliers: np.ndarray, cell: float = 0.05) -> bool:
+    """Whether a plane is a surface things rest on (a floor, a mattress, a table top), from its inliers.
+
+    Such a surface is large and covered by its points. A plane can instead slice a lying
+    patient along their front: its inliers then span a body's length and width (a band over
+    the body, a line across the mattress beside it) but cover little of that area.
+
+    Args:
+        plane: The candidate plane.
+        inliers: (K,3) the points within 1 cm of it.
+        cell: Grid cell (m) of the covered area; larger where the inliers are too sparse to
+            fill it (about four points a cell), so that a sparse cloud's bed is still a bed.
+    """
+    extent = _extent(inliers)
+    if extent is None or extent[0] < 1.0 or extent[1] < 0.5:
+        return False
+    cell = max(cell, 2.0 * float(np.sqrt(extent[0] * extent[1] / len(inliers))))
+    basis = support_frame(
+        np.array([1.0, 0.0, 0.0]) if abs(plane.normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0]), plane.normal
+    )[:, :2]
+    cells = np.unique(np.floor(inliers @ basis / cell).astype(np.int64), axis=0)
+    return len(cells) * cell**2 >= SUPPORT_MIN_AREA
+
+
+def within_outline(points: np.ndarray, plane: Plane, inliers: np.ndarray, cell: float = 0.05) -> np.ndarray:
+    """(N,) bool: points whose projection onto ``plane`` falls on a cell its inliers occupy (dilated by one)."""
+    if len(inliers) == 0:
+        return np.zeros(len(points), dtype=bool)
+    basis = support_frame(
+        np.array([1.0, 0.0, 0.0]) if abs(plane.normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0]), plane.normal
+    )[:, :2]
+    lo = (inliers @ basis).min(axis=0) - 2 * cell
+    occupied_ij = np.floor((inliers @ basis - lo) / cell).astype(np.int64)
+    grid = np.zeros(tuple(occupied_ij.max(axis=0) + 3), dtype=bool)
+    grid[occupied_ij[:, 0], occupied_ij[:, 1]] = True
+    grid = binary_dilation(grid, np.ones((3, 3), dtype=bool))
+    ij = np.floor((points @ basis - lo) / cell).astype(np.int64)
+    inside = np.all((ij >= 0) & (ij < grid.shape), axis=1)
+    out = np.zeros(len(points), dtype=bool)
+    out[inside] = grid[ij[inside, 0], ij[inside, 1]]
+    return out
+
+
 def spans(inliers: np.ndarray, long: float, short: float) -> bool:
     """Whether the inliers cover at least long x short metres horizontally (a bed, not a chest or a pillow)."""
+    extent = _extent(inliers)
+    return extent is not None and bool(extent[0] >= long and extent[1] >= short)
+
+
+def _extent(inliers: np.ndarray) -> np.ndarray | None:
+    """(2,) the inliers' horizontal extent (m) along their principal axes (5th–95th percentile), longest
+    first; None for fewer than 10 points."""
     if len(inliers) < 10:
-        return False
+        return None
     xy = inliers[:, :2] - inliers[:, :2].mean(axis=0)
-    _, s, vt = np.linalg.svd(xy, full_matrices=False)
+    _, _, vt = np.linalg.svd(xy, full_matrices=False)
     proj = xy @ vt.T
-    ext = np.percentile(proj, 95, axis=0) - np.percentile(proj, 5, axis=0)
-    return bool(ext[0] >= long and ext[1] >= short)
+    return np.percentile(proj, 95, axis=0) - np.percentile(proj, 5, axis=0)
 
 
 def support_mask(points: np.ndarray, bed: Plane, margin: float = 0.012) -> np.ndarray:
     """(N,) bool: points on or below the bed's top surface (support, not patient)."""
     return bed.height(points) < margin
 
-__all__ = ["Plane", "Support", "analyse_support", "find_bed_plane", "ransac_horizontal_plane", "spans", "support_mask"]
+
+__all__ = [
+    "Plane",
+    "Support",
+    "analyse_support",
+    "is_support",
+    "ransac_horizontal_plane",
+    "spans",
+    "support_mask",
+    "within_outline",
+]
