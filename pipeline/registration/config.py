@@ -81,6 +81,7 @@ class SearchConfig:
 
     headings: int = 8  # rolls tried about each cranial axis (a full circle)
     refine: int = 4  # distinct hypotheses refined by a short fit (see posture_search._diverse)
+    candidate_margin: float = 0.05  # m of cost by which a second person-sized object must beat the first to be fitted
     rigid_iterations: int = 12  # trimmed rigid ICP per hypothesis, before it is scored
     cluster_link: float = 0.04  # m, points closer than this belong to one object
     min_cluster_points: int = 400

@@ -418,7 +418,7 @@ def search_posture(
         terms = visibility_terms(v, _normals(body, v), patient, scene_pts, scene_org, ptree)
         refined.append((Hypothesis(h.posture, h.heading, params, terms, refined=True), ci))
     refined.sort(key=lambda hc: hc[0].cost(config))
-    best, ci = refined[0]
+    best, ci = _on_the_patient(refined, config)
     chosen = {id(h) for h, _ in refined}
     ranked = [h for h, c in refined + [hc for hc in hyps if id(hc[0]) not in chosen] if c == ci]
     return SearchResult(best, ranked, support, sel[candidates[ci]], _margin(best, ranked, config), notes)
@@ -493,7 +493,27 @@ def _diverse(hyps: list[tuple[Hypothesis, int]], n: int) -> list[tuple[Hypothesi
             out.append((h, ci, R))
         if len(out) == n:
             break
+    # Every candidate patient gets its best start refined, so that the choice between them
+    # (_on_the_patient) compares refined fits.
+    for ci in sorted({c for _, c in hyps} - {c for _, c, _ in out}):
+        h = next(h for h, c in hyps if c == ci)
+        out.append((h, ci, h.params.R_world_body()[0].double().numpy()))
     return [(h, ci) for h, ci, _ in out]
+
+
+def _on_the_patient(refined: list[tuple[Hypothesis, int]], config: SearchConfig) -> tuple[Hypothesis, int]:
+    """The best refined hypothesis on the first-ranked candidate (the largest, most central object),
+    unless another candidate's fits clearly better (by ``config.candidate_margin``).
+
+    Two person-sized objects are often two people (the patient and a bystander, or the person
+    holding the sensor): both fit a body well, so the lower cost alone would as often fit the
+    bystander; the capture is centred on the patient. Furniture taken first fits a body badly.
+    """
+    best = refined[0]
+    first = next((hc for hc in refined if hc[1] == 0), None)
+    if first is not None and first[0].cost(config) - best[0].cost(config) < config.candidate_margin:
+        return first
+    return best
 
 
 def _anterior(params: BodyParams) -> np.ndarray:

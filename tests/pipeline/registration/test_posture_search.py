@@ -77,3 +77,24 @@ def test_runner_up_of_another_facing_scores_worse(searches):
     _, _, result = searches["supine"]
     assert result.margin > 0.0
     assert result.hypotheses[0] is result.best and result.best.refined
+
+
+def test_a_second_person_beside_the_patient_is_not_fitted(searches):
+    """Two person-sized objects both fit a body; the one the capture centres on is the patient.
+
+    Seen on real scans: the person holding the sensor, seated beside a standing patient, fitted
+    better than the patient and was registered instead.
+    """
+    case, body, _ = searches["standing"]
+    capture = _cloud_only(case.capture)
+    pts = np.asarray(capture.pointcloud.points, np.float64)
+    origins = capture.ray_origins()
+    on_patient = np.flatnonzero(case.point_objects == OBJECT_INDEX["patient"])
+    rng = np.random.default_rng(1)
+    bystander = rng.choice(on_patient, int(0.8 * len(on_patient)), replace=False)  # smaller: partly seen
+    shift = np.array([1.3, 0.0, 0.0])
+    both = np.vstack([pts, pts[bystander] + shift])
+    result = search_posture(body, both, np.vstack([origins, origins[bystander]]), np.random.default_rng(0))
+    fitted = both[result.patient]
+    assert np.mean(np.isin(result.patient, on_patient)) > 0.8, "the patient's own points"
+    assert abs(np.median(fitted[:, 0]) - np.median(pts[on_patient, 0])) < 0.2
