@@ -198,9 +198,9 @@ def real_report_markdown(summary: dict[str, Any], scores: list[RealScore]) -> st
         f"Coarse parts: {', '.join(COARSE_PARTS)}. A fit is bad above {BAD_FIT_MM:.0f} mm scan→mesh median;",
         f"backward when its pelvis faces more than {BACKWARD_DEG:.0f}° from the truth.",
         "",
-        "| variant | cases | refused | scan→mesh mm | torso mm | part agreement | backward | bad | bad unflagged "
-        "| flagged | s (median) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| variant | cases | refused | scan→mesh mm | torso mm | part agreement | backward | backward unflagged "
+        "| bad | bad unflagged | flagged | s (median) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key in [k for k in summary if k not in ("data",)]:
         b = summary[key]
@@ -211,7 +211,7 @@ def real_report_markdown(summary: dict[str, Any], scores: list[RealScore]) -> st
             f"| {_fmt(b['scan_mesh_median_mm'])} {mark(t['scan_mesh_median_mm'])} "
             f"| {_fmt(b['torso_median_mm'])} {mark(t['torso_median_mm'])} "
             f"| {_fmt(b['part_agreement'], 3)} {mark(t['part_agreement'])} "
-            f"| {b['backward_fits']} {mark(t['backward_fits'])} | {b['bad_fits']} "
+            f"| {b['backward_fits']} {mark(t['backward_fits'])} | {b['unflagged_backward_fits']} | {b['bad_fits']} "
             f"| {b['unflagged_bad_fits']} {mark(t['unflagged_bad_fits'])} "
             f"| {b['flagged']} | {_fmt(b['median_seconds'])} |"
         )

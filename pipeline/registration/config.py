@@ -89,6 +89,8 @@ class SearchConfig:
     free_space_weight: float = 0.25  # m per unit share of free-space violations, in the ranking cost
     support_min_fraction: float = 0.03  # of the points, for a horizontal plane to count as support
     seed: int = 0
+    place_arms: bool = True  # search the winner's arm layout (pipeline.registration.arm_placement)
+    facing_check: bool = True  # refine the winner turned around (front and back swapped) too; keep the better
     # The short fit of each refined hypothesis: the visible model onto the scan, a subset of the
     # scan onto the model, a lying start kept on its support plane.
     refine_iterations: tuple[int, int] = (10, 20)  # global, everything

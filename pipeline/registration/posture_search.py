@@ -13,7 +13,9 @@ hypothesis is moved onto the patient by a rigid ICP and scored by the visibility
 :mod:`pipeline.registration.visibility`: the model surface facing a sensor must be explained by
 points, and no observed point may lie behind the model along its sensor ray. The best of each
 kind (head end, side up) is sized to the patient and refined by a short fit; the best refined
-one wins, and the posture is read from its joints.
+one wins. It is checked against itself turned around (front and back swapped, refined alike),
+its arms are searched (:mod:`pipeline.registration.arm_placement`), and the posture is read from
+its joints.
 
 What the scene offers decides nothing by itself: a raised plane under the patient favours
 lying postures only through the scores (a bed is where lying bodies are, but people sit on
@@ -34,6 +36,7 @@ from scipy.spatial.transform import Rotation
 from pipeline.body import JOINT_NAMES, BodyModel, BodyParams
 from pipeline.body.ik import limb_pose
 from pipeline.postures import FAMILIES, LYING_POSTURES, POSTURES, classify_posture
+from pipeline.registration.arm_placement import place_arms
 from pipeline.registration.config import SearchConfig
 from pipeline.registration.errors import RegistrationError
 from pipeline.registration.fitting import (
@@ -86,7 +89,11 @@ class SearchResult:
         support: The support found.
         patient: (M,) indices of the patient's points in the cloud.
         margin: Cost gap (m) between the winner and the best hypothesis of another posture or
-            facing (more than 90° apart); small means the start was a close call.
+            facing (more than 90° apart), or the winner turned around; small means the start was a
+            close call.
+        notes: What a user should know about the search.
+        facing: Costs (m) of the winner as found and turned around (front and back swapped, refined
+            alike), the better kept; None without the facing check.
     """
 
     best: Hypothesis
@@ -95,6 +102,7 @@ class SearchResult:
     patient: np.ndarray
     margin: float
     notes: list[str] = field(default_factory=list)
+    facing: tuple[float, float] | None = None
 
 
 def _clusters(points: np.ndarray, link: float, min_points: int) -> list[np.ndarray]:
@@ -397,31 +405,53 @@ def search_posture(
                 heading = R_total @ B0 @ np.array([0.0, 0.0, 1.0])
                 hyps.append((Hypothesis(name, heading, _moved(template, R_total, t_total), terms), ci))
     hyps.sort(key=lambda hc: hc[0].cost(config))
+    normals_of: dict[int, np.ndarray] = {}
+
+    def refine_start(params: BodyParams, ci: int) -> tuple[BodyParams, VisibilityTerms]:
+        """A start sized, moved rigidly onto candidate ``ci``, refined by a short fit, and scored."""
+        patient, ptree, _, _ = contexts[ci]
+        sensor = origins[candidates[ci]].mean(axis=0)
+        toward_sensor = sensor - patient.mean(axis=0)
+        toward_sensor /= np.linalg.norm(toward_sensor)
+        v = body.posed(params).vertices
+        R, t = _rigid_align(v[keep], _normals(body, v)[keep], patient, ptree, sensor, config.rigid_iterations)
+        if ci not in normals_of:
+            normals_of[ci] = estimate_normals(patient, ptree, config.refine_normal_neighbours)
+        params = _refine(body, _moved(params, R, t), patient, normals_of[ci], toward_sensor, support, rng, config)
+        return params, score(params, ci)
+
+    def score(params: BodyParams, ci: int) -> VisibilityTerms:
+        patient, ptree, scene_pts, scene_org = contexts[ci]
+        v = body.posed(params).vertices
+        return visibility_terms(v, _normals(body, v), patient, scene_pts, scene_org, ptree)
+
+    def with_arms(h: Hypothesis, ci: int) -> Hypothesis:
+        patient, ptree, scene_pts, scene_org = contexts[ci]
+        arms = place_arms(body, h.params, patient, scene_pts, scene_org, config.free_space_weight, ptree)
+        return Hypothesis(h.posture, h.heading, arms.params, score(arms.params, ci), refined=True)
+
     refined: list[tuple[Hypothesis, int]] = []
     for h, ci in _diverse(hyps, config.refine):
-        patient, ptree, scene_pts, scene_org = contexts[ci]
-        toward_sensor = origins[candidates[ci]].mean(axis=0) - patient.mean(axis=0)
-        toward_sensor /= np.linalg.norm(toward_sensor)
-        params = _sized(body, h, patient, statures)
-        v = body.posed(params).vertices
-        R, t = _rigid_align(
-            v[keep],
-            _normals(body, v)[keep],
-            patient,
-            ptree,
-            origins[candidates[ci]].mean(axis=0),
-            config.rigid_iterations,
-        )
-        normals = estimate_normals(patient, ptree, config.refine_normal_neighbours)
-        params = _refine(body, _moved(params, R, t), patient, normals, toward_sensor, support, rng, config)
-        v = body.posed(params).vertices
-        terms = visibility_terms(v, _normals(body, v), patient, scene_pts, scene_org, ptree)
+        params, terms = refine_start(_sized(body, h, contexts[ci][0], statures), ci)
         refined.append((Hypothesis(h.posture, h.heading, params, terms, refined=True), ci))
     refined.sort(key=lambda hc: hc[0].cost(config))
     best, ci = _on_the_patient(refined, config)
     chosen = {id(h) for h, _ in refined}
     ranked = [h for h, c in refined + [hc for hc in hyps if id(hc[0]) not in chosen] if c == ci]
-    return SearchResult(best, ranked, support, sel[candidates[ci]], _margin(best, ranked, config), notes)
+    margin = _margin(best, ranked, config)  # between the starts as the search compared them
+    placed = with_arms(best, ci) if config.place_arms else best
+    facing = None
+    if config.facing_check:
+        twin_params, twin_terms = refine_start(_turned_around(body, best.params), ci)
+        twin = Hypothesis(best.posture, -best.heading, twin_params, twin_terms, refined=True)
+        twin = with_arms(twin, ci) if config.place_arms else twin
+        facing = (placed.cost(config), twin.cost(config))
+        if facing[1] < facing[0]:
+            placed = twin
+        margin = min(margin, abs(facing[1] - facing[0]))  # front or back: a close call is one too
+    ranked = [placed if h is best else h for h in ranked]
+    best = placed
+    return SearchResult(best, ranked, support, sel[candidates[ci]], margin, notes, facing)
 
 
 #: Limb configurations the search tries, each from the posture family that holds the limbs so:
@@ -514,6 +544,14 @@ def _on_the_patient(refined: list[tuple[Hypothesis, int]], config: SearchConfig)
     if first is not None and first[0].cost(config) - best[0].cost(config) < config.candidate_margin:
         return first
     return best
+
+
+def _turned_around(body: BodyModel, params: BodyParams) -> BodyParams:
+    """The body turned 180° about its own cranial axis through its centre: front and back swapped."""
+    R = params.R_world_body()[0].double().numpy()
+    centre = body.posed(params).vertices.mean(axis=0)
+    turn = Rotation.from_rotvec(np.pi * R[:, 2]).as_matrix()
+    return _moved(params, turn, centre - turn @ centre)
 
 
 def _anterior(params: BodyParams) -> np.ndarray:

@@ -60,45 +60,135 @@ class VisibilityTerms:
         return self.visible_distance + self.point_distance + free_space_weight * self.free_space
 
 
-def _camera(origin: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, float]:
-    """(3,3) rows: image x, image y, forward of a camera at ``origin`` looking at ``target``; and its focal length."""
-    forward = target - origin
-    dist = float(np.linalg.norm(forward))
-    forward = forward / dist
-    helper = np.array([0.0, 0.0, 1.0]) if abs(forward[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    x = np.cross(forward, helper)
-    x /= np.linalg.norm(x)
-    return np.stack([x, np.cross(forward, x), forward]), dist / PIXEL
+@dataclass(frozen=True, eq=False)
+class DepthView:
+    """A pinhole view from a sensor origin toward a body, with pixels of about :data:`PIXEL` there.
+
+    Attributes:
+        origin: (3,) the sensor origin in W.
+        rows: (3,3) rows: image x, image y, forward (W).
+        focal: Focal length in pixels.
+        half: Half the image size in pixels (the image covers ±1.6 m around the target).
+    """
+
+    origin: np.ndarray
+    rows: np.ndarray
+    focal: float
+    half: int
+
+    @staticmethod
+    def looking_at(origin: np.ndarray, target: np.ndarray) -> DepthView:
+        forward = target - origin
+        dist = float(np.linalg.norm(forward))
+        forward = forward / dist
+        helper = np.array([0.0, 0.0, 1.0]) if abs(forward[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+        x = np.cross(forward, helper)
+        x /= np.linalg.norm(x)
+        focal = dist / PIXEL
+        half = int(np.ceil(focal * 1.6 / max(dist, 0.3))) + 2
+        return DepthView(origin, np.stack([x, np.cross(forward, x), forward]), focal, half)
+
+    @property
+    def size(self) -> int:
+        return 2 * self.half
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N,2) pixel (row, col) and (N,) distance from the origin (pixels outside the image or
+        behind the camera are −1)."""
+        c = (points - self.origin) @ self.rows.T
+        z = c[:, 2]
+        ok = z > 0.05
+        u = np.full(len(points), -1, np.int64)
+        v = np.full(len(points), -1, np.int64)
+        u[ok] = np.floor(self.focal * c[ok, 0] / z[ok]).astype(np.int64) + self.half
+        v[ok] = np.floor(self.focal * c[ok, 1] / z[ok]).astype(np.int64) + self.half
+        inside = ok & (u >= 0) & (u < self.size) & (v >= 0) & (v < self.size)
+        u[~inside] = -1
+        v[~inside] = -1
+        return np.stack([v, u], axis=1), np.linalg.norm(points - self.origin, axis=1)
+
+    def depth_buffer(self, pix: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """(size,size) nearest splatted depth per pixel (inf where nothing), single-pixel holes filled."""
+        buf = np.full((self.size, self.size), np.inf)
+        ok = pix[:, 0] >= 0
+        np.minimum.at(buf, (pix[ok, 0], pix[ok, 1]), depth[ok])
+        # Fill single-pixel holes between splatted vertices, not the border of the silhouette:
+        # a hole has finite neighbours on both sides in a row or in a column.
+        filled = minimum_filter(buf, size=3, mode="constant", cval=np.inf)
+        finite = np.isfinite(buf)
+        pad = np.pad(finite, 1)
+        between = (pad[1:-1, :-2] & pad[1:-1, 2:]) | (pad[:-2, 1:-1] & pad[2:, 1:-1])
+        return np.where(~finite & between, filled, buf)
+
+    @staticmethod
+    def lookup(buffer: np.ndarray, pix: np.ndarray) -> np.ndarray:
+        """(N,) the buffer's depth at each pixel (inf outside the image)."""
+        out = np.full(len(pix), np.inf)
+        ok = pix[:, 0] >= 0
+        out[ok] = buffer[pix[ok, 0], pix[ok, 1]]
+        return out
 
 
-def _project(
-    points: np.ndarray, origin: np.ndarray, R: np.ndarray, f: float, half: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel (row, col) and depth of points; rows outside the image or behind the camera get −1."""
-    c = (points - origin) @ R.T
-    z = c[:, 2]
-    ok = z > 0.05
-    u = np.full(len(points), -1, np.int64)
-    v = np.full(len(points), -1, np.int64)
-    u[ok] = np.floor(f * c[ok, 0] / z[ok]).astype(np.int64) + half
-    v[ok] = np.floor(f * c[ok, 1] / z[ok]).astype(np.int64) + half
-    inside = ok & (u >= 0) & (u < 2 * half) & (v >= 0) & (v < 2 * half)
-    u[~inside] = -1
-    v[~inside] = -1
-    return np.stack([v, u], axis=1), np.linalg.norm(points - origin, axis=1)
+@dataclass(frozen=True, eq=False)
+class SurfaceView:
+    """What one sensor origin sees of a surface, and which scene points the surface covers.
+
+    Attributes:
+        view: The depth view from the origin.
+        buffer: Its depth buffer of the surface.
+        visible: (V,) which vertices the origin sees (facing it, in front in the buffer).
+        points: (n,) indices of the scene points seen from this origin.
+        pixels: (n,2) their pixels; depths: (n,) their distances from the origin.
+        surface: (n,) the buffer's depth at each of them (inf: outside the surface's silhouette).
+    """
+
+    view: DepthView
+    buffer: np.ndarray
+    visible: np.ndarray
+    points: np.ndarray
+    pixels: np.ndarray
+    depths: np.ndarray
+    surface: np.ndarray
+
+    @property
+    def covered(self) -> np.ndarray:
+        """(n,) the points inside the surface's silhouette."""
+        return np.isfinite(self.surface)
+
+    @property
+    def behind(self) -> np.ndarray:
+        """(n,) the points the sensor saw through the surface (free-space violations)."""
+        return self.covered & (self.depths > self.surface + FREE_SPACE_MARGIN)
 
 
-def _depth_buffer(pix: np.ndarray, depth: np.ndarray, size: int) -> np.ndarray:
-    buf = np.full((size, size), np.inf)
-    ok = pix[:, 0] >= 0
-    np.minimum.at(buf, (pix[ok, 0], pix[ok, 1]), depth[ok])
-    # Fill single-pixel holes between splatted vertices, not the border of the silhouette:
-    # a hole has finite neighbours on both sides in a row or in a column.
-    filled = minimum_filter(buf, size=3, mode="constant", cval=np.inf)
-    finite = np.isfinite(buf)
-    pad = np.pad(finite, 1)
-    between = (pad[1:-1, :-2] & pad[1:-1, 2:]) | (pad[:-2, 1:-1] & pad[2:, 1:-1])
-    return np.where(~finite & between, filled, buf)
+def surface_views(
+    vertices: np.ndarray,
+    vertex_normals: np.ndarray,
+    scene_points: np.ndarray,
+    scene_origins: np.ndarray,
+    centre: np.ndarray | None = None,
+) -> list[SurfaceView]:
+    """One :class:`SurfaceView` per distinct sensor origin (origins equal to the millimetre are one).
+
+    Args:
+        vertices: (V,3) surface vertices in W, with (V,3) outward ``vertex_normals``.
+        scene_points: (N,3) observed points, with (N,3) ``scene_origins``.
+        centre: Where the views look (default: the vertices' mean).
+    """
+    centre = vertices.mean(axis=0) if centre is None else centre
+    origins, which = np.unique(np.round(scene_origins, 3), axis=0, return_inverse=True)
+    which = which.reshape(-1)
+    out = []
+    for k, origin in enumerate(origins):
+        view = DepthView.looking_at(origin, centre)
+        vpix, vdepth = view.project(vertices)
+        buf = view.depth_buffer(vpix, vdepth)
+        facing = np.einsum("ij,ij->i", vertex_normals, origin - vertices) > 0
+        visible = facing & (vpix[:, 0] >= 0) & (vdepth <= DepthView.lookup(buf, vpix) + VISIBLE_SLACK)
+        points = np.flatnonzero(which == k)
+        ppix, pdepth = view.project(scene_points[points])
+        out.append(SurfaceView(view, buf, visible, points, ppix, pdepth, DepthView.lookup(buf, ppix)))
+    return out
 
 
 def visibility_terms(
@@ -120,33 +210,11 @@ def visibility_terms(
         body_tree: A KD-tree of ``body_points``, when the caller has one.
     """
     body_tree = body_tree or cKDTree(body_points)
-    centre = vertices.mean(axis=0)
     # One depth buffer per distinct origin; points seen from that origin are tested against it.
-    origins, which = np.unique(np.round(scene_origins, 3), axis=0, return_inverse=True)
-    which = which.reshape(-1)
-    visible = np.zeros(len(vertices), dtype=bool)
-    behind = inside = 0
-    size = 0
-    for k, origin in enumerate(origins):
-        R, f = _camera(origin, centre)
-        # The image covers ±1.6 m around the body.
-        half = int(np.ceil(f * 1.6 / max(float(np.linalg.norm(centre - origin)), 0.3))) + 2
-        size = 2 * half
-        vpix, vdepth = _project(vertices, origin, R, f, half)
-        buf = _depth_buffer(vpix, vdepth, size)
-        facing = np.einsum("ij,ij->i", vertex_normals, origin - vertices) > 0
-        ok = vpix[:, 0] >= 0
-        front = np.zeros(len(vertices), dtype=bool)
-        front[ok] = vdepth[ok] <= buf[vpix[ok, 0], vpix[ok, 1]] + VISIBLE_SLACK
-        visible |= facing & front
-        sel = which == k
-        ppix, pdepth = _project(scene_points[sel], origin, R, f, half)
-        pok = ppix[:, 0] >= 0
-        surface = np.full(len(ppix), np.inf)
-        surface[pok] = buf[ppix[pok, 0], ppix[pok, 1]]
-        covered = np.isfinite(surface)
-        inside += int(covered.sum())
-        behind += int(np.sum(covered & (pdepth > surface + FREE_SPACE_MARGIN)))
+    views = surface_views(vertices, vertex_normals, scene_points, scene_origins)
+    visible = np.logical_or.reduce([v.visible for v in views])
+    inside = sum(int(v.covered.sum()) for v in views)
+    behind = sum(int(v.behind.sum()) for v in views)
     vis = vertices[visible]
     if len(vis):
         d_vis, _ = body_tree.query(vis, distance_upper_bound=TRUNCATE)
@@ -207,10 +275,14 @@ def surface_distance(
 
 __all__ = [
     "FREE_SPACE_MARGIN",
+    "VISIBLE_SLACK",
+    "DepthView",
+    "SurfaceView",
     "PIXEL",
     "TRUNCATE",
     "VisibilityTerms",
     "solid_mask",
+    "surface_views",
     "surface_distance",
     "visibility_terms",
 ]

@@ -11,7 +11,8 @@ import pytest
 from pipeline.body import JOINT_NAMES, load_body_model
 from pipeline.capture import Capture
 from pipeline.postures import classify_posture
-from pipeline.registration.posture_search import search_posture
+from pipeline.registration.config import SearchConfig
+from pipeline.registration.posture_search import _turned_around, search_posture
 from pipeline.synthetic.generate import preset, synthesize
 from pipeline.synthetic.scene import OBJECT_INDEX, SceneConfig
 
@@ -98,3 +99,26 @@ def test_a_second_person_beside_the_patient_is_not_fitted(searches):
     fitted = both[result.patient]
     assert np.mean(np.isin(result.patient, on_patient)) > 0.8, "the patient's own points"
     assert abs(np.median(fitted[:, 0]) - np.median(pts[on_patient, 0])) < 0.2
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_the_start_turned_around_was_refined_alike_and_fits_worse(searches, name):
+    # The facing check: with the start facing the right way (above), the same body with front and
+    # back swapped, refined alike, must cost more, and the cheaper of the two is the one kept.
+    _, _, result = searches[name]
+    assert result.facing is not None
+    assert result.best.cost(SearchConfig()) == pytest.approx(min(result.facing))
+    assert max(result.facing) > min(result.facing) + 0.002
+
+
+def test_turning_around_swaps_front_and_back_in_place():
+    body = load_body_model("anny")
+    params = body.default_params()
+    once = _turned_around(body, params)
+    twice = _turned_around(body, once)
+    a, b = body.posed(params), body.posed(once)
+    np.testing.assert_allclose(b.vertices.mean(axis=0), a.vertices.mean(axis=0), atol=1e-5)
+    R0, R1 = params.R_world_body()[0].double().numpy(), once.R_world_body()[0].double().numpy()
+    np.testing.assert_allclose(R1[:, 2], R0[:, 2], atol=1e-6)  # the same cranial axis
+    np.testing.assert_allclose(R1[:, 1], -R0[:, 1], atol=1e-6)  # anterior and posterior swapped
+    np.testing.assert_allclose(body.posed(twice).vertices, a.vertices, atol=1e-5)
