@@ -50,7 +50,7 @@ _ICP_REACH = (0.10, 0.04)  # m, longest correspondence of the articulated ICP, f
 _STEPS_DEG = (15.0, 7.5)
 _PASSES = 2  # pattern-search moves per step size
 _MAX_NEAR_POINTS = 1000  # points within the arm's reach that score a candidate
-_ARM_STRIDE = 3  # every other arm vertex scores a candidate (they are ~1 cm apart, the depth pixels 2.5 cm)
+_ARM_STRIDE = 3  # every third arm vertex scores a candidate (they are ~1 cm apart, the depth pixels 2.5 cm)
 _MIN_GAIN = 0.0005  # m of cost a new layout must gain over the arm as it is
 # m of cost per 180° that each segment turns away from where it was: an arm the sensor cannot
 # see (behind the body) costs the same anywhere there, and should stay where the start put it.
@@ -123,8 +123,8 @@ class _ArmScorer:
     """The search cost of a body whose one arm moves, the rest of the body fixed.
 
     The same cost as :meth:`VisibilityTerms.cost` of the whole body, with what the rest of the
-    body contributes computed once; only that the arm may hide some of the rest from a sensor is
-    left out.
+    body contributes computed once (only that the arm may hide some of the rest from a sensor is
+    left out), plus the share of arm vertices inside the rest of the body.
     """
 
     def __init__(
