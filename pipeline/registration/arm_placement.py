@@ -86,7 +86,7 @@ def _reachable(u: np.ndarray, f: np.ndarray) -> bool:
     return bool(u[0] > -0.35 and u[1] < 0.75 and u @ f > np.cos(np.radians(150)))
 
 
-def _grid(side: str) -> list[tuple[np.ndarray, np.ndarray]]:
+def _grid(side: str) -> list[Pair]:
     """(upper arm, forearm) direction pairs in B for one arm; the right arm's mirror the left's.
 
     Upper-arm directions spread over the sphere (a Fibonacci lattice), less those through the
@@ -107,7 +107,7 @@ def _grid(side: str) -> list[tuple[np.ndarray, np.ndarray]]:
         (0.0, 0.0, -1.0),  # down
         (0.7, -0.7, 0.0),  # outward
     ]
-    pairs = []
+    pairs: list[Pair] = []
     for u in uppers:
         pairs.append((u, u))
         for f in map(_unit, forearm_options):
