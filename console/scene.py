@@ -200,6 +200,25 @@ class SessionScene:
         self._nodes[name] = (kind, handle)
         return handle
 
+    def _add_see_through_mesh(
+        self, name: str, vertices: np.ndarray, faces: np.ndarray, color: palette.RGB, opacity: float
+    ) -> None:
+        """A translucent mesh seen from both sides (the points stay visible through it), casting no shadows."""
+        self._add(
+            name,
+            "mesh",
+            self.scene.add_mesh_simple(
+                name,
+                vertices,
+                faces,
+                color=color,
+                opacity=opacity,
+                side="double",
+                cast_shadow=False,
+                receive_shadow=False,
+            ),
+        )
+
     def _remove_under(self, prefix: str, keep_root: bool = True) -> None:
         names = [n for n in self._nodes if n.startswith(prefix + "/") or (n == prefix and not keep_root)]
         # Deepest first: viser removes a node's children with it, and a second removal only warns.
@@ -287,20 +306,8 @@ class SessionScene:
                 except KeyError:
                     continue
                 name = f"/capture/priors/{prior.view}"
-                self._add(
-                    name,
-                    "mesh",
-                    self.scene.add_mesh_simple(
-                        name,
-                        transform_points(T, prior.vertices.astype(np.float64)),
-                        prior.faces,
-                        color=palette.PRIOR,
-                        opacity=0.25,
-                        side="double",
-                        cast_shadow=False,
-                        receive_shadow=False,
-                    ),
-                )
+                vertices = transform_points(T, prior.vertices.astype(np.float64))
+                self._add_see_through_mesh(name, vertices, prior.faces, palette.PRIOR, 0.25)
 
     def set_point_colors(self, mode: str) -> None:
         """``"part"`` (body part once segmented, grey unlabelled) or ``"rgb"`` (the sensor's colours)."""
@@ -374,20 +381,7 @@ class SessionScene:
             self.result = result
             self._draw_points()
             body = result.body
-            self._add(
-                "/body/mesh",
-                "mesh",
-                self.scene.add_mesh_simple(
-                    "/body/mesh",
-                    body.vertices,
-                    body.faces,
-                    color=palette.BODY,
-                    opacity=0.3,
-                    side="double",
-                    cast_shadow=False,
-                    receive_shadow=False,
-                ),
-            )
+            self._add_see_through_mesh("/body/mesh", body.vertices, body.faces, palette.BODY, 0.3)
             self._draw_skeleton(result.skeleton)
             self._remove_under("/targets")
             self.targets = {}

@@ -33,6 +33,7 @@ from scipy.spatial.transform import Rotation
 from pipeline.body import PART_INDEX, POSE_INDEX, BodyModel, BodyParams, PosedBody
 from pipeline.body.ik import limb_pose, rotation_between
 from pipeline.body.parts import JOINT_INDEX
+from pipeline.geometry import normalize
 from pipeline.registration.visibility import FREE_SPACE_MARGIN, TRUNCATE, VISIBLE_SLACK, DepthView, surface_views
 
 SIDES: tuple[str, ...] = ("left", "right")
@@ -63,18 +64,16 @@ class ArmPlacement:
 
     Attributes:
         params: The body with its arms placed (the input's other parameters unchanged).
-        moved: Per side, whether that arm was moved.
         gain: Per side, the cost (m) the move gained (0 when kept).
     """
 
     params: BodyParams
-    moved: Mapping[str, bool]
     gain: Mapping[str, float]
 
-
-def _unit(v: Sequence[float]) -> np.ndarray:
-    a = np.asarray(v, float)
-    return a / np.linalg.norm(a)
+    @property
+    def moved(self) -> Mapping[str, bool]:
+        """Per side, whether that arm was moved."""
+        return {side: gain > 0 for side, gain in self.gain.items()}
 
 
 def _reachable(u: np.ndarray, f: np.ndarray) -> bool:
@@ -110,7 +109,7 @@ def _grid(side: str) -> list[Pair]:
     pairs: list[Pair] = []
     for u in uppers:
         pairs.append((u, u))
-        for f in map(_unit, forearm_options):
+        for f in normalize(np.array(forearm_options)):
             if _reachable(u, f) and u @ f < np.cos(0.2):
                 pairs.append((u, f))
     if side == "right":
@@ -232,8 +231,8 @@ class _RigidArm:
         self.upper = posed.part_labels[self.index] == PART_INDEX[f"{side}_upper_arm"]
         joint = {n: posed.joints[JOINT_INDEX[f"{side}_{n}"]] for n in ("shoulder", "elbow", "wrist")}
         self.shoulder, self.elbow, wrist = joint["shoulder"], joint["elbow"], joint["wrist"]
-        self.u0 = _unit(self.elbow - self.shoulder)
-        self.f0 = _unit(wrist - self.elbow)
+        self.u0 = normalize(self.elbow - self.shoulder)
+        self.f0 = normalize(wrist - self.elbow)
 
     def moved(self, u: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(A,3) vertices and (A,3) normals of the arm with its upper arm along ``u`` and forearm along
@@ -287,9 +286,9 @@ class _RigidArm:
                 D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
                 turn = Vt.T @ D @ U.T
                 if segment is self.upper:
-                    u, f = _unit(turn @ u), _unit(turn @ f)  # the forearm turns with the upper arm
+                    u, f = normalize(turn @ u), normalize(turn @ f)  # the forearm turns with the upper arm
                 else:
-                    f = _unit(turn @ f)
+                    f = normalize(turn @ f)
         return u, f
 
 
@@ -300,6 +299,7 @@ class _ArmSearch:
         self,
         body: BodyModel,
         params: BodyParams,
+        rest_joints: np.ndarray,
         side: str,
         body_points: np.ndarray,
         body_tree: cKDTree,
@@ -307,8 +307,7 @@ class _ArmSearch:
         scene_origins: np.ndarray,
         free_space_weight: float,
     ):
-        self.body, self.params, self.side = body, params, side
-        self.rest_joints = body.posed(body.default_params()).joints
+        self.body, self.params, self.rest_joints, self.side = body, params, rest_joints, side
         self.R = params.R_world_body()[0].double().numpy()
         self.mirror = np.array([1.0, 1.0, 1.0]) if side == "left" else np.array([-1.0, 1.0, 1.0])
         posed = body.posed(params)
@@ -434,13 +433,16 @@ def place_arms(
     """
     body_tree = body_tree or cKDTree(body_points)
     current = params.detach()
+    rest_joints = body.posed(body.default_params()).joints  # limb_pose's reference
     gain: dict[str, float] = {}
     for side in SIDES:
-        search = _ArmSearch(body, current, side, body_points, body_tree, scene_points, scene_origins, free_space_weight)
+        search = _ArmSearch(
+            body, current, rest_joints, side, body_points, body_tree, scene_points, scene_origins, free_space_weight
+        )
         placed, gain[side] = search.run()
         if placed is not None:
             current = placed
-    return ArmPlacement(current, {side: gain[side] > 0 for side in SIDES}, gain)
+    return ArmPlacement(current, gain)
 
 
 __all__ = ["ArmPlacement", "SIDES", "place_arms"]

@@ -6,13 +6,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
-import os
 import re
 import signal
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import httpx
 import numpy as np
@@ -32,16 +29,10 @@ from backend.webrtc.client import ExpertClient
 from backend.webrtc.messages import TargetApproved
 from pipeline.errors import PipgError
 from pipeline.geometry import make_transform
+from tests.backend.subprocesses import free_port, launcher, start, start_serve
 from tests.backend.support import LiveServer, bearer, wait_until
 
-REPO = Path(__file__).resolve().parents[2]
-# The command modules driven the way backend/cli.py drives every command.
-LAUNCH = (
-    "import argparse, sys; from backend.commands import serve, headset_sim; "
-    "p = argparse.ArgumentParser(prog='pipg'); p.add_argument('-v', '--verbose', action='store_true'); "
-    "sub = p.add_subparsers(dest='command', required=True); serve.register(sub); headset_sim.register(sub); "
-    "a = p.parse_args(sys.argv[1:]); sys.exit(a.func(a))"
-)
+LAUNCH = launcher("serve", "headset_sim")
 
 
 # --------------------------------------------------------------------------- pieces (fast)
@@ -194,77 +185,28 @@ async def test_run_headset_in_process_streams_uploads_and_stops_cleanly_when_can
 # --------------------------------------------------------------------------- subprocesses (slow)
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _env() -> dict:
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    env.pop("PIPG_OPERATOR_TOKEN", None)
-    return env
-
-
 @pytest.mark.slow
 def test_headset_sim_end_to_end_against_pipg_serve(tmp_path):
-    port = _free_port()
+    port = free_port()
     url = f"http://127.0.0.1:{port}"
-    serve = subprocess.Popen(
-        [
-            sys.executable,
-            "-c",
-            LAUNCH,
-            "serve",
-            "--port",
-            str(port),
-            "--data-dir",
-            str(tmp_path / "data"),
-            "--webrtc-loopback",
-        ],
-        cwd=REPO,
-        env=_env(),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    serve = start_serve(LAUNCH, tmp_path / "data", port, timeout=60)
     sim = None
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{url}/api/health", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert serve.poll() is None and time.monotonic() < deadline, "pipg serve did not come up"
-            time.sleep(0.1)
-        sim = subprocess.Popen(
-            [
-                sys.executable,
-                "-c",
-                LAUNCH,
-                "headset-sim",
-                "--server",
-                url,
-                "--create",
-                "--loopback",
-                "--preset",
-                "small",
-                "--seed",
-                "32",
-                "--exit-after-approvals",
-                "1",
-                "--fps",
-                "5",
-            ],
-            cwd=REPO,
-            env=_env(),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
+        sim = start(
+            LAUNCH,
+            "headset-sim",
+            "--server",
+            url,
+            "--create",
+            "--loopback",
+            "--preset",
+            "small",
+            "--seed",
+            "32",
+            "--exit-after-approvals",
+            "1",
+            "--fps",
+            "5",
         )
         out: list[str] = []
         session = expert = None

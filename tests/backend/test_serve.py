@@ -1,14 +1,10 @@
 """``pipg serve`` (backend/commands/serve.py) in a subprocess: it serves, and restarts on the same data."""
 
 import argparse
-import os
 import re
 import signal
-import socket
 import subprocess
 import sys
-import time
-from pathlib import Path
 
 import httpx
 import pytest
@@ -16,15 +12,9 @@ import pytest
 from backend import exposure
 from backend.commands import serve
 from pipeline.errors import PipgError
+from tests.backend.subprocesses import REPO, command_env, free_port, launcher, start_serve
 
-REPO = Path(__file__).resolve().parents[2]
-# The command module is driven the way backend/cli.py drives every command.
-LAUNCH = (
-    "import argparse, sys; from backend.commands import serve; "
-    "p = argparse.ArgumentParser(prog='pipg'); p.add_argument('-v', '--verbose', action='store_true'); "
-    "sub = p.add_subparsers(dest='command', required=True); serve.register(sub); "
-    "a = p.parse_args(sys.argv[1:]); sys.exit(a.func(a))"
-)
+LAUNCH = launcher("serve")
 
 
 def test_arguments():
@@ -38,49 +28,8 @@ def test_arguments():
     assert p.parse_args(["serve"]).webrtc_loopback is None, "unset: the environment decides"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _env() -> dict[str, str]:
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    env.pop("PIPG_OPERATOR_TOKEN", None)
-    return env
-
-
 def _start(data_dir, port, *options: str):
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-c",
-            LAUNCH,
-            "serve",
-            "--port",
-            str(port),
-            "--data-dir",
-            str(data_dir),
-            "--webrtc-loopback",
-            *options,
-        ],
-        cwd=REPO,
-        env=_env(),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    deadline = time.monotonic() + 30
-    while True:
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=1).status_code == 200:
-                return proc
-        except httpx.TransportError:
-            pass
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            raise AssertionError(f"pipg serve did not come up: {proc.communicate()[1][-2000:]}")
-        time.sleep(0.1)
+    return start_serve(LAUNCH, data_dir, port, *options)
 
 
 def _stop(proc):
@@ -92,7 +41,7 @@ def _stop(proc):
 
 @pytest.mark.slow
 def test_serve_runs_and_a_restart_keeps_the_session(tmp_path):
-    port = _free_port()
+    port = free_port()
     proc = _start(tmp_path / "data", port)
     try:
         s = httpx.post(f"http://127.0.0.1:{port}/api/sessions").json()
@@ -148,13 +97,13 @@ def test_serve_on_a_non_loopback_address_without_a_token_refuses_to_start(tmp_pa
             "--host",
             "0.0.0.0",
             "--port",
-            str(_free_port()),
+            str(free_port()),
             "--data-dir",
             str(tmp_path / "data"),
         ],
         check=False,
         cwd=REPO,
-        env=_env(),
+        env=command_env(),
         capture_output=True,
         text=True,
         timeout=90,
@@ -169,7 +118,7 @@ def test_serve_on_a_non_loopback_address_without_a_token_refuses_to_start(tmp_pa
 
 @pytest.mark.slow  # a subprocess: pipg's own start-up takes seconds
 def test_serve_with_insecure_open_sessions_starts_and_warns(tmp_path):
-    port = _free_port()
+    port = free_port()
     proc = _start(tmp_path / "data", port, "--host", "0.0.0.0", "--insecure-open-sessions")
     try:
         assert httpx.post(f"http://127.0.0.1:{port}/api/sessions").status_code == 201, "open, as asked"
