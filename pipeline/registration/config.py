@@ -87,6 +87,8 @@ class SearchConfig:
     min_cluster_points: int = 400
     max_points: int = 20_000  # points used by the search (random subset)
     free_space_weight: float = 0.25  # m per unit share of free-space violations, in the ranking cost
+    face_weight: float = 0.08  # m per unit share of the faces seen near a start's head that look the other way
+    find_faces: bool = True  # look for faces in the patient's colours (pipeline.registration.face_cue)
     support_min_fraction: float = 0.03  # of the points, for a horizontal plane to count as support
     seed: int = 0
     place_arms: bool = True  # search the winner's arm layout (pipeline.registration.arm_placement)

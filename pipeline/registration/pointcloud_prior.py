@@ -36,9 +36,9 @@ class PointCloudPriors:
     def priors(self, capture: Capture) -> list[ViewPrior]:
         points = np.asarray(capture.pointcloud.points, np.float64)
         origins = capture.ray_origins()
-        self.search = search_posture(
-            self.body, points, origins, np.random.default_rng(self.config.seed), capture.posture_hint, self.config
-        )
+        rng = np.random.default_rng(self.config.seed)
+        colors = capture.pointcloud.colors
+        self.search = search_posture(self.body, points, origins, rng, capture.posture_hint, self.config, colors)
         params = self.search.best.params
         posed: PosedBody = self.body.posed(params)
         return [

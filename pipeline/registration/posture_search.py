@@ -39,6 +39,7 @@ from pipeline.postures import FAMILIES, LYING_POSTURES, POSTURES, classify_postu
 from pipeline.registration.arm_placement import place_arms
 from pipeline.registration.config import SearchConfig
 from pipeline.registration.errors import RegistrationError
+from pipeline.registration.face_cue import FaceSighting, HeadLandmarks, face_agreement, find_faces
 from pipeline.registration.fitting import (
     EVERYTHING,
     GLOBAL,
@@ -67,6 +68,8 @@ class Hypothesis:
         params: The body placed there (after refinement, when refined).
         terms: Its visibility terms.
         refined: Whether the short fit ran.
+        face: What the faces seen in the patient's colours say against it, in [0, 1]
+            (:attr:`pipeline.registration.face_cue.FaceAgreement.penalty`).
     """
 
     posture: str
@@ -74,9 +77,10 @@ class Hypothesis:
     params: BodyParams
     terms: VisibilityTerms
     refined: bool = False
+    face: float = 0.0
 
     def cost(self, config: SearchConfig) -> float:
-        return self.terms.cost(config.free_space_weight)
+        return self.terms.cost(config.free_space_weight) + config.face_weight * self.face
 
 
 @dataclass(frozen=True, eq=False)
@@ -94,6 +98,8 @@ class SearchResult:
         notes: What a user should know about the search.
         facing: Costs (m) of the winner as found and turned around (front and back swapped, refined
             alike), the better kept; None without the facing check.
+        faces: The faces seen in the patient's colours (empty for a cloud without colour).
+        head: The body model's head landmarks the faces are compared with.
     """
 
     best: Hypothesis
@@ -103,6 +109,8 @@ class SearchResult:
     margin: float
     notes: list[str] = field(default_factory=list)
     facing: tuple[float, float] | None = None
+    faces: list[FaceSighting] = field(default_factory=list)
+    head: HeadLandmarks | None = None
 
 
 def _clusters(points: np.ndarray, link: float, min_points: int) -> list[np.ndarray]:
@@ -345,6 +353,7 @@ def search_posture(
     rng: np.random.Generator,
     posture_hint: str | None = None,
     config: SearchConfig = SearchConfig(),
+    colors: np.ndarray | None = None,
 ) -> SearchResult:
     """Find the posture, facing and placement of the patient in a point cloud (see the module docstring).
 
@@ -356,12 +365,15 @@ def search_posture(
         rng: Random source (subsampling, RANSAC).
         posture_hint: Restricts the search to one family when given.
         config: The search's numbers.
+        colors: (N,3) uint8 RGB per point, when the cloud has colour: faces found in it tell
+            which way the head looks (:mod:`pipeline.registration.face_cue`).
 
     Raises:
         RegistrationError: when no person-sized object is found.
     """
     if posture_hint is not None and posture_hint not in POSTURES:
         raise RegistrationError(f"unknown posture hint {posture_hint!r}; choose one of {', '.join(POSTURES)}")
+    full_points, full_origins = points, origins
     if len(points) > config.max_points:
         sel = np.sort(rng.choice(len(points), config.max_points, replace=False))
         points = points[sel]
@@ -381,13 +393,16 @@ def search_posture(
     templates = {name: _template(body, name) for name in configurations}
     keep = _template_subset(body)
     statures = _statures(body)
+    head = HeadLandmarks.of(body)
     hyps: list[tuple[Hypothesis, int]] = []
     contexts = []
+    faces: list[list[FaceSighting]] = []
     for ci, patient_idx in enumerate(candidates):
         patient = points[patient_idx]
         ptree = cKDTree(patient)
         near_scene = solid & (np.linalg.norm(points - patient.mean(axis=0), axis=1) < 2.0)
         contexts.append((patient, ptree, points[near_scene], origins[near_scene]))
+        faces.append(_faces(full_points, full_origins, colors, ptree, origins[patient_idx], config))
         sensor = origins[patient_idx].mean(axis=0)
         for name in configurations:
             template = templates[name]
@@ -403,7 +418,8 @@ def search_posture(
                 v, vn = v0 @ R_total.T + t_total, n0 @ R_total.T
                 terms = visibility_terms(v, vn, patient, contexts[ci][2], contexts[ci][3], ptree)
                 heading = R_total @ B0 @ np.array([0.0, 0.0, 1.0])
-                hyps.append((Hypothesis(name, heading, _moved(template, R_total, t_total), terms), ci))
+                face = face_agreement(faces[ci], head, v).share
+                hyps.append((Hypothesis(name, heading, _moved(template, R_total, t_total), terms, face=face), ci))
     hyps.sort(key=lambda hc: hc[0].cost(config))
     normals_of: dict[int, np.ndarray] = {}
 
@@ -425,15 +441,22 @@ def search_posture(
         v = body.posed(params).vertices
         return visibility_terms(v, _normals(body, v), patient, scene_pts, scene_org, ptree)
 
+    def hypothesis(
+        posture: str, heading: np.ndarray, params: BodyParams, terms: VisibilityTerms, ci: int
+    ) -> Hypothesis:
+        """A refined start, with what the faces seen say against it."""
+        face = face_agreement(faces[ci], head, body.posed(params).vertices).share
+        return Hypothesis(posture, heading, params, terms, refined=True, face=face)
+
     def with_arms(h: Hypothesis, ci: int) -> Hypothesis:
         patient, ptree, scene_pts, scene_org = contexts[ci]
         arms = place_arms(body, h.params, patient, scene_pts, scene_org, config.free_space_weight, ptree)
-        return Hypothesis(h.posture, h.heading, arms.params, score(arms.params, ci), refined=True)
+        return hypothesis(h.posture, h.heading, arms.params, score(arms.params, ci), ci)
 
     refined: list[tuple[Hypothesis, int]] = []
     for h, ci in _diverse(hyps, config.refine):
         params, terms = refine_start(_sized(body, h, contexts[ci][0], statures), ci)
-        refined.append((Hypothesis(h.posture, h.heading, params, terms, refined=True), ci))
+        refined.append((hypothesis(h.posture, h.heading, params, terms, ci), ci))
     refined.sort(key=lambda hc: hc[0].cost(config))
     best, ci = _on_the_patient(refined, config)
     chosen = {id(h) for h, _ in refined}
@@ -443,7 +466,7 @@ def search_posture(
     facing = None
     if config.facing_check:
         twin_params, twin_terms = refine_start(_turned_around(body, best.params), ci)
-        twin = Hypothesis(best.posture, -best.heading, twin_params, twin_terms, refined=True)
+        twin = hypothesis(best.posture, -best.heading, twin_params, twin_terms, ci)
         twin = with_arms(twin, ci) if config.place_arms else twin
         facing = (placed.cost(config), twin.cost(config))
         if facing[1] < facing[0]:
@@ -451,7 +474,25 @@ def search_posture(
         margin = min(margin, abs(facing[1] - facing[0]))  # front or back: a close call is one too
     ranked = [placed if h is best else h for h in ranked]
     best = placed
-    return SearchResult(best, ranked, support, sel[candidates[ci]], margin, notes, facing)
+    return SearchResult(best, ranked, support, sel[candidates[ci]], margin, notes, facing, faces[ci], head)
+
+
+def _faces(
+    points: np.ndarray,
+    origins: np.ndarray | None,
+    colors: np.ndarray | None,
+    patient_tree: cKDTree,
+    patient_origins: np.ndarray,
+    config: SearchConfig,
+) -> list[FaceSighting]:
+    """Faces in the colours of a candidate's points, from the whole cloud (the search's subset is
+    too sparse for a face): every point within 2 cm of the candidate's subset."""
+    if colors is None or not config.find_faces:
+        return []
+    d, nearest = patient_tree.query(points, distance_upper_bound=0.02)
+    on = np.flatnonzero(np.isfinite(d))
+    ray_origins = patient_origins[nearest[on]] if origins is None else origins[on]
+    return find_faces(points[on], np.asarray(colors)[on], ray_origins)
 
 
 #: Limb configurations the search tries, each from the posture family that holds the limbs so:

@@ -17,7 +17,10 @@ scores as well as a right one. The gate measures what such a fit gets wrong:
 * ``support_plausible``: a lying body rests on a plane under it, a standing one on the floor,
   and none sinks into its support;
 * ``posture_margin_mm`` (prior-free start only): how much better the winning start scored than
-  the best start facing another way — a close call is not trusted.
+  the best start facing another way — a close call is not trusted;
+* ``faces_near_head`` / ``faces_disagreeing`` (prior-free start on a coloured cloud): faces
+  found in the patient's colours near the fitted head, and how many of them the head looks away
+  from (:mod:`pipeline.registration.face_cue`) — a body back to front.
 
 Each has a threshold (:class:`QualityThresholds`); ``ok`` is false when any is crossed, and
 ``reasons`` names each one in words a clinician can act on.
@@ -35,6 +38,7 @@ from scipy.spatial import cKDTree
 
 from pipeline.body import COARSE_PARTS, PART_INDEX, PosedBody
 from pipeline.postures import LYING_POSTURES
+from pipeline.registration.face_cue import face_agreement
 from pipeline.registration.posture_search import SearchResult
 from pipeline.registration.scene_analysis import Support
 from pipeline.registration.visibility import solid_mask, surface_distance, visibility_terms
@@ -55,6 +59,7 @@ class QualityThresholds:
     max_support_gap: float = 0.08  # m between a resting body's lowest point and its support
     min_side_agreement: float = 0.8
     min_posture_margin_mm: float = 5.0  # prior-free start: the best start of another facing scored this close
+    max_face_disagreement: float = 0.5  # share of the faces seen near the head that it looks away from (below it)
 
 
 @dataclass(frozen=True)
@@ -74,6 +79,8 @@ class Quality:
     posture: str
     posture_margin_mm: float | None
     patient_points: int
+    faces_near_head: int | None = None
+    faces_disagreeing: int | None = None
     thresholds: QualityThresholds = field(default_factory=QualityThresholds)
 
     def to_json(self) -> dict[str, Any]:
@@ -197,6 +204,14 @@ def assess_quality(
             f"a start facing another way scored within {margin:.1f} mm "
             f"(limit {t.min_posture_margin_mm:.0f} mm)"
         )
+    faces = None
+    if search is not None and search.head is not None:
+        faces = face_agreement(search.faces, search.head, body.vertices)
+        if faces.near and faces.share >= t.max_face_disagreement:
+            reasons.append(
+                f"the sensor saw a face at the body's head ({faces.disagreeing} of {faces.near} sightings there), "
+                "but the head looks away from it: front and back swapped?"
+            )
     return Quality(
         ok=not reasons,
         reasons=tuple(reasons),
@@ -211,6 +226,8 @@ def assess_quality(
         posture=posture,
         posture_margin_mm=margin,
         patient_points=len(obj),
+        faces_near_head=None if faces is None else faces.near,
+        faces_disagreeing=None if faces is None else faces.disagreeing,
         thresholds=thresholds,
     )
 

@@ -8,9 +8,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline.body import PosedBody
+from pipeline.body import PosedBody, load_body_model
+from pipeline.registration.face_cue import FaceSighting, HeadLandmarks
+from pipeline.registration.posture_search import Hypothesis, SearchResult
 from pipeline.registration.quality import assess_quality
 from pipeline.registration.scene_analysis import support_mask
+from pipeline.registration.visibility import VisibilityTerms
 
 pytestmark = pytest.mark.slow
 
@@ -73,3 +76,35 @@ def test_a_body_fitted_onto_furniture_is_refused(body_registrations):
     q = assess_quality(on_box, scene, scene_origins, labels, np.ones(len(scene), bool), reg.support, "supine")
     assert not q.ok
     assert q.explained_fraction < 0.6 or q.scan_distance_mm > 25
+
+
+def _search_with_faces(reg, eligible, faces):
+    """The prior-free start's outcome as the gate reads it: the patient's points and the faces seen."""
+    terms = VisibilityTerms(0.02, 0.015, 0.9, 0.02, 0.9, 0.1, 500)
+    best = Hypothesis(reg.posture, np.zeros(3), reg.params, terms, refined=True)
+    patient = np.flatnonzero(eligible & (reg.point_labels >= 0))
+    head = HeadLandmarks.of(load_body_model(reg.body_model))
+    return SearchResult(best, [best], reg.support, patient, float("inf"), faces=faces, head=head), head
+
+
+def test_a_body_looking_away_from_the_face_seen_is_refused(body_registrations):
+    case, reg, pts, origins, eligible = _inputs(body_registrations)
+    probe, head = _search_with_faces(reg, eligible, [])
+    centre, looks = head.face(reg.body.vertices)
+    sensor = centre + 2.0 * looks
+    toward = dataclasses.replace(probe, faces=[FaceSighting(centre + 0.08 * looks, looks, sensor)])
+    q = assess_quality(reg.body, pts, origins, reg.point_labels, eligible, reg.support, "supine", toward)
+    assert q.ok, q.reasons
+    assert (q.faces_near_head, q.faces_disagreeing) == (1, 0)
+
+    behind = centre - 0.08 * looks  # the back of the head, seen as a face looking away from the body's face
+    away = dataclasses.replace(probe, faces=[FaceSighting(behind, -looks, centre - 2 * looks)])
+    q = assess_quality(reg.body, pts, origins, reg.point_labels, eligible, reg.support, "supine", away)
+    assert not q.ok
+    assert (q.faces_near_head, q.faces_disagreeing) == (1, 1)
+    assert any("front and back swapped" in r for r in q.reasons)
+    assert q.to_json()["faces_disagreeing"] == 1
+
+
+def test_without_the_prior_free_start_no_faces_are_measured(body_registrations):
+    assert body_registrations["supine"][1].quality.faces_near_head is None
