@@ -30,7 +30,7 @@ from pipeline.registration.visibility import DepthView
 
 PIXEL = 0.004  # m, image pixel size at the patient's distance: a face spans 30–60 pixels
 FACE_SIZE = (0.08, 0.32)  # m, the side of a cascade's face box that can be a person's face
-MAX_ORIGINS = 4  # sensor origins rendered (those that saw most of the patient)
+MAX_ORIGINS = 2  # sensor origins rendered (those that saw most of the patient): each costs ~0.1–0.3 s
 MIN_POINTS = 8  # observed points inside a face box's centre for a sighting
 NEAR_HEAD = 0.25  # m, a sighting this close to a fit's head is about that head
 CLEAR = 0.3  # cosine: a sighting disagrees with a head whose face looks this far past 90° away
@@ -117,6 +117,17 @@ def find_faces(points: np.ndarray, colors: np.ndarray, origins: np.ndarray) -> l
     """
     if len(points) == 0:
         return []
+    # One OpenCV thread: its pool's workers keep spinning after a parallel detection and slowed the
+    # registration's torch and numpy work that follows by 15–25 % on two cores.
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        return _find_faces(points, colors, origins)
+    finally:
+        cv2.setNumThreads(threads)
+
+
+def _find_faces(points: np.ndarray, colors: np.ndarray, origins: np.ndarray) -> list[FaceSighting]:
     cascade = _frontal_cascade()
     keys, which, counts = np.unique(np.round(origins, 3), axis=0, return_inverse=True, return_counts=True)
     which = which.reshape(-1)
