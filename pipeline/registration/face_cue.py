@@ -20,6 +20,7 @@ point each pixel came from (which a sighting needs for its position).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -59,13 +60,9 @@ def _cascade(name: str) -> cv2.CascadeClassifier:
     return cascade
 
 
-_CASCADES: dict[str, cv2.CascadeClassifier] = {}
-
-
+@functools.cache
 def _frontal_cascade() -> cv2.CascadeClassifier:
-    if not _CASCADES:
-        _CASCADES["frontal"] = _cascade("haarcascade_frontalface_default.xml")
-    return _CASCADES["frontal"]
+    return _cascade("haarcascade_frontalface_default.xml")
 
 
 def splat(view: DepthView, points: np.ndarray, colors: np.ndarray, radius: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -95,7 +92,7 @@ def splat(view: DepthView, points: np.ndarray, colors: np.ndarray, radius: int =
 
 
 def _rolled(view: DepthView, quarter_turns: int) -> DepthView:
-    """``view`` rolled about its optical axis by 90° steps: the cascades find upright faces only."""
+    """``view`` rolled about its optical axis by 90° steps: the cascade finds upright faces only."""
     x, y, forward = view.rows
     for _ in range(quarter_turns % 4):
         x, y = y, -x
@@ -140,14 +137,13 @@ def _find_faces(points: np.ndarray, colors: np.ndarray, origins: np.ndarray) -> 
         if dist < 0.3:
             continue
         reach = float(np.max(np.linalg.norm(pts - centre, axis=1)))
-        base = DepthView.looking_at(origin, centre)
         focal = dist / PIXEL
         half = int(np.ceil(focal * min(reach, 1.3) / dist)) + 8
-        base = DepthView(origin, base.rows, focal, half)
+        base = DepthView(origin, DepthView.looking_at(origin, centre).rows, focal, half)
         for turns in range(4):
             view = _rolled(base, turns)
             image, index = splat(view, pts, colors[sel])
-            # The cascades scan the drawn part only (a lying patient fills a band of the image).
+            # The cascade scans the drawn part only (a lying patient fills a band of the image).
             rows, cols = np.nonzero(index >= 0)
             if len(rows) == 0:
                 continue

@@ -423,8 +423,8 @@ def search_posture(
     hyps.sort(key=lambda hc: hc[0].cost(config))
     normals_of: dict[int, np.ndarray] = {}
 
-    def refine_start(params: BodyParams, ci: int) -> tuple[BodyParams, VisibilityTerms]:
-        """A start sized, moved rigidly onto candidate ``ci``, refined by a short fit, and scored."""
+    def refine_start(params: BodyParams, ci: int) -> BodyParams:
+        """A start moved rigidly onto candidate ``ci`` and refined by a short fit."""
         patient, ptree, _, _ = contexts[ci]
         sensor = origins[candidates[ci]].mean(axis=0)
         toward_sensor = sensor - patient.mean(axis=0)
@@ -433,30 +433,25 @@ def search_posture(
         R, t = _rigid_align(v[keep], _normals(body, v)[keep], patient, ptree, sensor, config.rigid_iterations)
         if ci not in normals_of:
             normals_of[ci] = estimate_normals(patient, ptree, config.refine_normal_neighbours)
-        params = _refine(body, _moved(params, R, t), patient, normals_of[ci], toward_sensor, support, rng, config)
-        return params, score(params, ci)
+        return _refine(body, _moved(params, R, t), patient, normals_of[ci], toward_sensor, support, rng, config)
 
-    def score(params: BodyParams, ci: int) -> VisibilityTerms:
+    def hypothesis(posture: str, heading: np.ndarray, params: BodyParams, ci: int) -> Hypothesis:
+        """A refined start, scored: its visibility terms and what the faces seen say against it."""
         patient, ptree, scene_pts, scene_org = contexts[ci]
         v = body.posed(params).vertices
-        return visibility_terms(v, _normals(body, v), patient, scene_pts, scene_org, ptree)
-
-    def hypothesis(
-        posture: str, heading: np.ndarray, params: BodyParams, terms: VisibilityTerms, ci: int
-    ) -> Hypothesis:
-        """A refined start, with what the faces seen say against it."""
-        face = face_agreement(faces[ci], head, body.posed(params).vertices).share
+        terms = visibility_terms(v, _normals(body, v), patient, scene_pts, scene_org, ptree)
+        face = face_agreement(faces[ci], head, v).share
         return Hypothesis(posture, heading, params, terms, refined=True, face=face)
 
     def with_arms(h: Hypothesis, ci: int) -> Hypothesis:
         patient, ptree, scene_pts, scene_org = contexts[ci]
         arms = place_arms(body, h.params, patient, scene_pts, scene_org, config.free_space_weight, ptree)
-        return hypothesis(h.posture, h.heading, arms.params, score(arms.params, ci), ci)
+        return hypothesis(h.posture, h.heading, arms.params, ci)
 
     refined: list[tuple[Hypothesis, int]] = []
     for h, ci in _diverse(hyps, config.refine):
-        params, terms = refine_start(_sized(body, h, contexts[ci][0], statures), ci)
-        refined.append((hypothesis(h.posture, h.heading, params, terms, ci), ci))
+        params = refine_start(_sized(body, h, contexts[ci][0], statures), ci)
+        refined.append((hypothesis(h.posture, h.heading, params, ci), ci))
     refined.sort(key=lambda hc: hc[0].cost(config))
     best, ci = _on_the_patient(refined, config)
     chosen = {id(h) for h, _ in refined}
@@ -465,8 +460,7 @@ def search_posture(
     placed = with_arms(best, ci) if config.place_arms else best
     facing = None
     if config.facing_check:
-        twin_params, twin_terms = refine_start(_turned_around(body, best.params), ci)
-        twin = hypothesis(best.posture, -best.heading, twin_params, twin_terms, ci)
+        twin = hypothesis(best.posture, -best.heading, refine_start(_turned_around(body, best.params), ci), ci)
         twin = with_arms(twin, ci) if config.place_arms else twin
         facing = (placed.cost(config), twin.cost(config))
         if facing[1] < facing[0]:
