@@ -34,6 +34,7 @@ from pipeline.body import PART_INDEX, POSE_INDEX, BodyModel, BodyParams, PosedBo
 from pipeline.body.ik import limb_pose, rotation_between
 from pipeline.body.parts import JOINT_INDEX
 from pipeline.geometry import normalize
+from pipeline.registration.scene_analysis import Plane
 from pipeline.registration.visibility import FREE_SPACE_MARGIN, TRUNCATE, VISIBLE_SLACK, DepthView, surface_views
 
 SIDES: tuple[str, ...] = ("left", "right")
@@ -46,7 +47,8 @@ _APART = np.cos(np.radians(20.0))  # shortlisted candidates differ by 20° in a 
 _KEEP = 2  # best shortlisted candidates refined by the pattern search
 _ICP_ITERATIONS = 4
 _INSIDE_TOLERANCE = 0.01  # m an arm vertex may sink into the rest of the body (soft tissue, blending)
-_INSIDE_COST = 0.05  # m of cost per unit share of arm vertices inside the rest of the body
+_INSIDE_COST = 0.05  # m of cost per unit share of arm vertices inside the rest of the body (or the mattress)
+_SUNK_TOLERANCE = 0.04  # m an arm vertex of a lying body may sink below the mattress' visible top
 _ICP_REACH = (0.10, 0.04)  # m, longest correspondence of the articulated ICP, first and last iteration
 _STEPS_DEG = (15.0, 7.5)
 _PASSES = 2  # pattern-search moves per step size
@@ -118,6 +120,18 @@ def _grid(side: str) -> list[Pair]:
     return pairs
 
 
+@dataclass(frozen=True, eq=False)
+class _Evidence:
+    """What an arm layout is scored against (see :func:`place_arms`'s arguments)."""
+
+    body_points: np.ndarray
+    body_tree: cKDTree
+    scene_points: np.ndarray
+    scene_origins: np.ndarray
+    free_space_weight: float
+    support: Plane | None = None
+
+
 class _ArmScorer:
     """The search cost of a body whose one arm moves, the rest of the body fixed.
 
@@ -132,14 +146,12 @@ class _ArmScorer:
         normals: np.ndarray,
         arm: np.ndarray,
         shoulder: np.ndarray,
-        body_points: np.ndarray,
-        body_tree: cKDTree,
-        scene_points: np.ndarray,
-        scene_origins: np.ndarray,
-        free_space_weight: float,
+        evidence: _Evidence,
     ):
+        body_points, body_tree = evidence.body_points, evidence.body_tree
         self.body_tree = body_tree
-        self.free_space_weight = free_space_weight
+        self.free_space_weight = evidence.free_space_weight
+        self.support = evidence.support
         rest = posed.vertices[~arm]
         rest_normals = normals[~arm]
         self.rest_tree, self.rest_normals = cKDTree(rest), rest_normals
@@ -157,7 +169,8 @@ class _ArmScorer:
         self.views = []
         rest_visible = np.zeros(len(rest), dtype=bool)
         self.inside = self.behind = 0
-        for seen in surface_views(rest, rest_normals, scene_points, scene_origins, posed.vertices.mean(axis=0)):
+        centre = posed.vertices.mean(axis=0)
+        for seen in surface_views(rest, rest_normals, evidence.scene_points, evidence.scene_origins, centre):
             rest_visible |= seen.visible
             self.inside += int(seen.covered.sum())
             self.behind += int(seen.behind.sum())
@@ -196,7 +209,10 @@ class _ArmScorer:
         # An arm inside the trunk hides from every term above: its share of vertices inside costs.
         _, q = self.rest_tree.query(arm)
         depth = np.einsum("ij,ij->i", arm - self.rest_tree.data[q], self.rest_normals[q])
-        inside_share = float(np.mean(depth < -_INSIDE_TOLERANCE))
+        hidden = depth < -_INSIDE_TOLERANCE
+        if self.support is not None:  # or inside the mattress, which hides it from every sensor too
+            hidden |= self.support.height(arm) < -_SUNK_TOLERANCE
+        inside_share = float(np.mean(hidden))
         return (
             visible_sum / max(n_visible, 1)
             + points_sum / self.n_points
@@ -301,11 +317,7 @@ class _ArmSearch:
         params: BodyParams,
         rest_joints: np.ndarray,
         side: str,
-        body_points: np.ndarray,
-        body_tree: cKDTree,
-        scene_points: np.ndarray,
-        scene_origins: np.ndarray,
-        free_space_weight: float,
+        evidence: _Evidence,
     ):
         self.body, self.params, self.rest_joints, self.side = body, params, rest_joints, side
         self.R = params.R_world_body()[0].double().numpy()
@@ -314,17 +326,7 @@ class _ArmSearch:
         arm = np.isin(posed.part_labels, [PART_INDEX[f"{side}_{p}"] for p in _ARM_PARTS])
         normals = np.asarray(trimesh.Trimesh(posed.vertices, body.faces, process=False).vertex_normals)
         self.rigid = _RigidArm(posed, normals, arm, side)
-        self.scorer = _ArmScorer(
-            posed,
-            normals,
-            arm,
-            self.rigid.shoulder,
-            body_points,
-            body_tree,
-            scene_points,
-            scene_origins,
-            free_space_weight,
-        )
+        self.scorer = _ArmScorer(posed, normals, arm, self.rigid.shoulder, evidence)
         self.arm_index = np.flatnonzero(arm)
         local = np.full(len(arm), -1)
         local[self.arm_index] = np.arange(len(self.arm_index))
@@ -420,6 +422,7 @@ def place_arms(
     scene_origins: np.ndarray,
     free_space_weight: float,
     body_tree: cKDTree | None = None,
+    support: Plane | None = None,
 ) -> ArmPlacement:
     """The arms of ``params`` moved to the directions that best explain the cloud (see the module docstring).
 
@@ -430,16 +433,17 @@ def place_arms(
         scene_points: (N,3) the points that constrain free space, with (N,3) ``scene_origins``.
         free_space_weight: Weight of the free-space share in the cost (m per unit share), as in the search.
         body_tree: A KD-tree of ``body_points``, when the caller has one.
+        support: The plane a lying body rests on: an arm sunk below it (hidden in the mattress,
+            so no other term sees it) costs like one inside the trunk. None for other postures.
     """
-    body_tree = body_tree or cKDTree(body_points)
+    evidence = _Evidence(
+        body_points, body_tree or cKDTree(body_points), scene_points, scene_origins, free_space_weight, support
+    )
     current = params.detach()
     rest_joints = body.posed(body.default_params()).joints  # limb_pose's reference
     gain: dict[str, float] = {}
     for side in SIDES:
-        search = _ArmSearch(
-            body, current, rest_joints, side, body_points, body_tree, scene_points, scene_origins, free_space_weight
-        )
-        placed, gain[side] = search.run()
+        placed, gain[side] = _ArmSearch(body, current, rest_joints, side, evidence).run()
         if placed is not None:
             current = placed
     return ArmPlacement(current, gain)

@@ -76,6 +76,23 @@ class PriorFitConfig:
 
 
 @dataclass(frozen=True)
+class BeddingConfig:
+    """What counts as bedding under the head, a pillow (:mod:`pipeline.registration.bedding`); m and m²."""
+
+    heights: tuple[float, float] = (0.03, 0.25)  # its top lies this high above the support
+    max_tilt_deg: float = 5.0  # its top plane is level with the support
+    level_cos: float = 0.95  # and so are its points' normals (within ~18°)
+    tolerance: float = 0.012  # points within this of its top plane are on it
+    cell: float = 0.05  # grid cell of its footprint
+    # Its top covers at least min_area and spans min_extent both ways: simulated pillows cover
+    # 0.11–0.22 m², 0.45 m across or more; real bodies' level patches (abdomen, thighs) ≤ 0.105 m².
+    min_area: float = 0.10
+    min_extent: float = 0.30
+    explained: float = 0.03  # a point this close to the placed body is explained by it
+    min_unexplained: float = 0.6  # the share of its points the placed body must leave unexplained
+
+
+@dataclass(frozen=True)
 class SearchConfig:
     """Numbers of the prior-free start (:mod:`pipeline.registration.posture_search`)."""
 
@@ -93,6 +110,9 @@ class SearchConfig:
     seed: int = 0
     place_arms: bool = True  # search the winner's arm layout (pipeline.registration.arm_placement)
     facing_check: bool = True  # refine the winner turned around (front and back swapped) too; keep the better
+    # Take a pillow the lying winner leaves unexplained out of the patient's points, and refine again.
+    remove_bedding: bool = True
+    bedding: BeddingConfig = BeddingConfig()
     # The short fit of each refined hypothesis: the visible model onto the scan, a subset of the
     # scan onto the model, a lying start kept on its support plane.
     refine_iterations: tuple[int, int] = (10, 20)  # global, everything

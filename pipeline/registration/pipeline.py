@@ -205,6 +205,8 @@ def register_body(
                 if plane is not None:
                     # The resting plane and what lies below it are support; other planes only where they are.
                     patient &= ~support_mask(pts, plane) if plane is bed else np.abs(plane.height(pts)) >= 0.012
+            if search is not None and search.bedding is not None:
+                patient &= ~search.bedding.contains(pts)
             if support.kind == "none":
                 warnings.append(
                     "no support plane (bed or floor) found: the patient is not separated from what they rest on"

@@ -37,6 +37,7 @@ from pipeline.body import JOINT_NAMES, BodyModel, BodyParams
 from pipeline.body.ik import limb_pose
 from pipeline.postures import FAMILIES, LYING_POSTURES, POSTURES, classify_posture
 from pipeline.registration.arm_placement import place_arms
+from pipeline.registration.bedding import Bedding, find_bedding, unexplained_share
 from pipeline.registration.config import SearchConfig
 from pipeline.registration.errors import RegistrationError
 from pipeline.registration.face_cue import FaceSighting, HeadLandmarks, face_agreement, find_faces
@@ -100,6 +101,8 @@ class SearchResult:
             alike), the better kept; None without the facing check.
         faces: The faces seen in the patient's colours (empty for a cloud without colour).
         head: The body model's head landmarks the faces are compared with.
+        bedding: The bedding under the head taken out of the patient's points, if any
+            (:mod:`pipeline.registration.bedding`).
     """
 
     best: Hypothesis
@@ -111,6 +114,7 @@ class SearchResult:
     facing: tuple[float, float] | None = None
     faces: list[FaceSighting] = field(default_factory=list)
     head: HeadLandmarks | None = None
+    bedding: Bedding | None = None
 
 
 def _clusters(points: np.ndarray, link: float, min_points: int) -> list[np.ndarray]:
@@ -445,7 +449,9 @@ def search_posture(
 
     def with_arms(h: Hypothesis, ci: int) -> Hypothesis:
         patient, ptree, scene_pts, scene_org = contexts[ci]
-        arms = place_arms(body, h.params, patient, scene_pts, scene_org, config.free_space_weight, ptree)
+        joints = dict(zip(JOINT_NAMES, body.posed(h.params).joints))
+        lying_on = support.plane if classify_posture(joints, support.up) in LYING_POSTURES else None
+        arms = place_arms(body, h.params, patient, scene_pts, scene_org, config.free_space_weight, ptree, lying_on)
         return hypothesis(h.posture, h.heading, arms.params, ci)
 
     refined: list[tuple[Hypothesis, int]] = []
@@ -457,6 +463,16 @@ def search_posture(
     chosen = {id(h) for h, _ in refined}
     ranked = [h for h, c in refined + [hc for hc in hyps if id(hc[0]) not in chosen] if c == ci]
     margin = _margin(best, ranked, config)  # between the starts as the search compared them
+    winner = best  # its place in the ranking goes to what it becomes below
+    bedding = _bedding(body, best, contexts[ci][0], support, rng, config) if config.remove_bedding else None
+    if bedding is not None:  # the patient without it, and the winner refined again on that
+        off_bedding = ~bedding.contains(contexts[ci][0])
+        candidates[ci] = candidates[ci][off_bedding]
+        patient = contexts[ci][0][off_bedding]
+        contexts[ci] = (patient, cKDTree(patient), contexts[ci][2], contexts[ci][3])
+        normals_of.pop(ci, None)
+        best = hypothesis(best.posture, best.heading, refine_start(_sized(body, best, patient, statures), ci), ci)
+        notes.append(f"bedding under the head (a pillow, {bedding.area:.2f} m²) was taken out of the patient's points")
     placed = with_arms(best, ci) if config.place_arms else best
     facing = None
     if config.facing_check:
@@ -466,9 +482,36 @@ def search_posture(
         if facing[1] < facing[0]:
             placed = twin
         margin = min(margin, abs(facing[1] - facing[0]))  # front or back: a close call is one too
-    ranked = [placed if h is best else h for h in ranked]
+    ranked = [placed if h is winner else h for h in ranked]
     best = placed
-    return SearchResult(best, ranked, support, sel[candidates[ci]], margin, notes, facing, faces[ci], head)
+    return SearchResult(best, ranked, support, sel[candidates[ci]], margin, notes, facing, faces[ci], head, bedding)
+
+
+def _bedding(
+    body: BodyModel,
+    best: Hypothesis,
+    patient: np.ndarray,
+    support: Support,
+    rng: np.random.Generator,
+    config: SearchConfig,
+) -> Bedding | None:
+    """The bedding in a supine or prone winner's cluster that the winner leaves unexplained, or None.
+
+    Only there does the head alone rest on the pillow. In lateral decubitus the lower arm and
+    shoulder lie on it or against it, in its footprint below its top; taking it out took them
+    out too, and the simulated lateral fits got worse (SIMULATION: 3 of 4 cases).
+    """
+    if support.plane is None:
+        return None
+    posed = body.posed(best.params)
+    if classify_posture(dict(zip(JOINT_NAMES, posed.joints)), support.up) not in _HEAD_ON_PILLOW:
+        return None
+    normals = estimate_normals(patient, cKDTree(patient), config.refine_normal_neighbours)
+    found = find_bedding(patient, normals, support.plane, rng, config.bedding)
+    if found is None:
+        return None
+    share = unexplained_share(found, patient, posed.vertices, config.bedding.explained)
+    return found if share >= config.bedding.min_unexplained else None
 
 
 def _faces(
@@ -502,6 +545,7 @@ _HINTED: dict[str, tuple[str, ...]] = {
     "left_lateral": ("left_lateral",),
     "right_lateral": ("right_lateral",),
 }
+_HEAD_ON_PILLOW = ("supine", "prone")  # postures whose head alone rests on a pillow (see _bedding)
 _TEMPLATE_VERTICES = 3000  # vertices used while hypotheses are aligned and scored (a random subset)
 
 

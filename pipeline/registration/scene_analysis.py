@@ -146,7 +146,7 @@ def is_support(plane: Plane, inliers: np.ndarray, cell: float = 0.05) -> bool:
     if extent is None or extent[0] < 1.0 or extent[1] < 0.5:
         return False
     cell = max(cell, 2.0 * float(np.sqrt(extent[0] * extent[1] / len(inliers))))
-    basis = _in_plane_axes(plane)
+    basis = in_plane_axes(plane)
     cells = np.unique(np.floor(inliers @ basis / cell).astype(np.int64), axis=0)
     return len(cells) * cell**2 >= SUPPORT_MIN_AREA
 
@@ -155,7 +155,7 @@ def within_outline(points: np.ndarray, plane: Plane, inliers: np.ndarray, cell: 
     """(N,) bool: points whose projection onto ``plane`` falls on a cell its inliers occupy (dilated by one)."""
     if len(inliers) == 0:
         return np.zeros(len(points), dtype=bool)
-    basis = _in_plane_axes(plane)
+    basis = in_plane_axes(plane)
     lo = (inliers @ basis).min(axis=0) - 2 * cell
     occupied_ij = np.floor((inliers @ basis - lo) / cell).astype(np.int64)
     grid = np.zeros(tuple(occupied_ij.max(axis=0) + 3), dtype=bool)
@@ -168,7 +168,7 @@ def within_outline(points: np.ndarray, plane: Plane, inliers: np.ndarray, cell: 
     return out
 
 
-def _in_plane_axes(plane: Plane) -> np.ndarray:
+def in_plane_axes(plane: Plane) -> np.ndarray:
     """(3,2) two orthonormal axes in ``plane`` (its grid's rows and columns)."""
     helper = np.array([1.0, 0.0, 0.0]) if abs(plane.normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     return support_frame(helper, plane.normal)[:, :2]
@@ -194,6 +194,7 @@ __all__ = [
     "Plane",
     "Support",
     "analyse_support",
+    "in_plane_axes",
     "is_support",
     "ransac_horizontal_plane",
     "support_mask",

@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
+import pytest
 import torch
 import trimesh
+from scipy.spatial import cKDTree
 
-from pipeline.body import JOINT_INDEX, POSE_INDEX
+from pipeline.body import JOINT_INDEX, PART_INDEX, POSE_INDEX
 from pipeline.body.ik import limb_pose
 from pipeline.postures import FAMILIES
-from pipeline.registration.arm_placement import _grid, place_arms
+from pipeline.registration.arm_placement import _INSIDE_COST, _SUNK_TOLERANCE, _ArmScorer, _Evidence, _grid, place_arms
+from pipeline.registration.scene_analysis import Plane
 
 AT_SIDES = {k: np.asarray(v) for k, v in FAMILIES["standing"].segments.items() if "shoulder" in k or "elbow" in k}
 
@@ -93,3 +98,25 @@ def test_the_grid_of_arm_directions_is_mirrored_between_sides():
     for (ul, fl), (ur, fr) in zip(left, right):
         np.testing.assert_allclose(ul * mirror, ur, atol=1e-12)
         np.testing.assert_allclose(fl * mirror, fr, atol=1e-12)
+
+
+def test_an_arm_sunk_into_the_mattress_costs_like_one_inside_the_trunk(anny):
+    # Hidden in the mattress, an arm escapes every visibility term: its sunk share is what costs.
+    # The left arm held out sideways and down, clear of the trunk; the mattress at the wrist's height.
+    out = np.array([0.8, 0.0, -0.6])
+    params = _posed(anny, {**AT_SIDES, "left_shoulder": out, "left_elbow": out})
+    posed = anny.posed(params)
+    sensor = np.array([0.3, -2.5, 0.4])
+    points = _seen(anny, params, sensor)
+    normals = np.asarray(trimesh.Trimesh(posed.vertices, anny.faces, process=False).vertex_normals)
+    arm = np.isin(posed.part_labels, [PART_INDEX[f"left_{p}"] for p in ("upper_arm", "forearm", "hand")])
+    wrist = _wrist(anny, params, "left")
+    mattress = Plane(normal=np.array([0.0, 0.0, 1.0]), offset=float(wrist[2]), inliers=0)
+    shoulder = posed.joints[JOINT_INDEX["left_shoulder"]]
+    seen = _Evidence(points, cKDTree(points), points, np.broadcast_to(sensor, points.shape), 0.25)
+    free = _ArmScorer(posed, normals, arm, shoulder, seen)
+    on_mattress = _ArmScorer(posed, normals, arm, shoulder, dataclasses.replace(seen, support=mattress))
+    sunk = np.mean(mattress.height(posed.vertices[arm]) < -_SUNK_TOLERANCE)
+    assert sunk > 0.05
+    gap = on_mattress.cost(posed.vertices[arm], normals[arm]) - free.cost(posed.vertices[arm], normals[arm])
+    assert gap == pytest.approx(_INSIDE_COST * sunk)

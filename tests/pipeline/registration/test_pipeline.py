@@ -7,6 +7,7 @@ import pytest
 from pipeline.capture import PointCloud
 from pipeline.registration import RegistrationConfig, RegistrationError, load_result, register
 from pipeline.registration.evaluation import torso_surface_distance
+from pipeline.synthetic.scene import OBJECT_INDEX
 
 
 @pytest.mark.parametrize("posture", ["supine", "left_lateral"])
@@ -154,6 +155,13 @@ def test_pointcloud_provider_alone_registers_the_patient(pointcloud_results, pos
     case, result = pointcloud_results[posture]
     assert result.posture == posture, "posture found from the point cloud alone (no hint)"
     assert torso_surface_distance(result.body, case.scene.body) < 0.025
+
+
+def test_the_prior_free_fit_gives_the_pillow_to_no_body_part(pointcloud_results):
+    # It touches the head; without the bedding step a quarter of the labelled points were the pillow's.
+    case, result = pointcloud_results["supine"]
+    labelled = result.point_labels >= 0
+    assert np.mean(case.point_objects[labelled] == OBJECT_INDEX["bed"]) < 0.03
 
 
 def test_labels_cover_the_capture(supine_case, supine_result):

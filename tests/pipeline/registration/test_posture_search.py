@@ -69,9 +69,24 @@ def test_the_start_has_the_patients_posture_and_facing(searches, name):
 def test_the_patient_is_found_among_clutter_and_bystanders(searches, name):
     case, _, result = searches[name]
     objects = case.point_objects[result.patient]
-    # On a bed the pillow touches the head and joins the cluster (the fit's scan term ignores it).
-    assert np.mean(objects == OBJECT_INDEX["patient"]) > (0.6 if name == "supine" else 0.8)
+    assert np.mean(objects == OBJECT_INDEX["patient"]) > 0.8
     assert np.mean(objects == OBJECT_INDEX["person"]) < 0.05, "not the bystander"
+
+
+def test_the_pillow_under_a_supine_head_is_taken_out_of_the_patient(searches):
+    # It touches the head and joins the cluster: a quarter of the patient's points, pulling the start
+    # towards the head end. Taken out, the bed's share of the patient is what the mattress' edge adds.
+    case, _, result = searches["supine"]
+    assert result.bedding is not None
+    assert any("pillow" in note for note in result.notes)
+    points = np.asarray(case.capture.pointcloud.points, np.float64)
+    on_bed = case.point_objects == OBJECT_INDEX["bed"]
+    held = result.bedding.contains(points)
+    assert np.mean(held[on_bed & (points[:, 2] > result.support.plane.offset + 0.03)]) > 0.8, "the pillow's points"
+    assert np.mean(held[case.point_objects == OBJECT_INDEX["patient"]]) < 0.03, "hardly any of the patient's"
+    assert np.mean(case.point_objects[result.patient] == OBJECT_INDEX["bed"]) < 0.05
+    for name in ("seated", "standing"):
+        assert searches[name][2].bedding is None, f"no bedding for a {name} patient"
 
 
 def test_runner_up_of_another_facing_scores_worse(searches):
