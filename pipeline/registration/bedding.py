@@ -115,23 +115,13 @@ def _footprint(plane: Plane, on_top: np.ndarray, config: BeddingConfig) -> Beddi
     return Bedding(plane, basis, origin, footprint, config.cell, config.tolerance)
 
 
-def unexplained(bedding: Bedding, points: np.ndarray, body_vertices: np.ndarray, distance: float) -> np.ndarray:
-    """(N,) bool: ``points`` on the bedding that lie farther than ``distance`` from the body.
-
-    An arm laid on the pillow, or a shoulder at its edge, lies in its footprint below its top
-    (in left lateral decubitus, the lower arm often does): the body explains those points.
-    """
-    out = bedding.contains(points)
-    if out.any():
-        d, _ = cKDTree(body_vertices).query(points[out], distance_upper_bound=distance)
-        out[np.flatnonzero(out)[np.isfinite(d)]] = False
-    return out
-
-
 def unexplained_share(bedding: Bedding, points: np.ndarray, body_vertices: np.ndarray, distance: float) -> float:
     """The share of ``points`` on the bedding that lie farther than ``distance`` from the body (0 if none)."""
-    on = int(bedding.contains(points).sum())
-    return float(unexplained(bedding, points, body_vertices, distance).sum()) / on if on else 0.0
+    on = points[bedding.contains(points)]
+    if len(on) == 0:
+        return 0.0
+    d, _ = cKDTree(body_vertices).query(on, distance_upper_bound=distance)
+    return float(np.mean(~np.isfinite(d)))
 
 
-__all__ = ["Bedding", "BeddingConfig", "find_bedding", "unexplained", "unexplained_share"]
+__all__ = ["Bedding", "find_bedding", "unexplained_share"]

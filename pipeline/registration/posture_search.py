@@ -339,7 +339,7 @@ def _refine(
         PosePrior(config.refine_w_pose_prior),
         ShapePenalty(config.refine_w_shape),
     ]
-    lying = classify_posture(dict(zip(JOINT_NAMES, body.posed(params).joints)), support.up) in LYING_POSTURES
+    lying = _posture(body.posed(params).joints, support.up) in LYING_POSTURES
     if support.plane is not None and lying:
         plane = support.plane
         sink, gap = config.refine_support_sink, config.refine_support_gap
@@ -427,6 +427,12 @@ def search_posture(
     hyps.sort(key=lambda hc: hc[0].cost(config))
     normals_of: dict[int, np.ndarray] = {}
 
+    def normals(ci: int) -> np.ndarray:
+        """Candidate ``ci``'s point normals (computed once per candidate's points)."""
+        if ci not in normals_of:
+            normals_of[ci] = estimate_normals(contexts[ci][0], contexts[ci][1], config.refine_normal_neighbours)
+        return normals_of[ci]
+
     def refine_start(params: BodyParams, ci: int) -> BodyParams:
         """A start moved rigidly onto candidate ``ci`` and refined by a short fit."""
         patient, ptree, _, _ = contexts[ci]
@@ -435,9 +441,7 @@ def search_posture(
         toward_sensor /= np.linalg.norm(toward_sensor)
         v = body.posed(params).vertices
         R, t = _rigid_align(v[keep], _normals(body, v)[keep], patient, ptree, sensor, config.rigid_iterations)
-        if ci not in normals_of:
-            normals_of[ci] = estimate_normals(patient, ptree, config.refine_normal_neighbours)
-        return _refine(body, _moved(params, R, t), patient, normals_of[ci], toward_sensor, support, rng, config)
+        return _refine(body, _moved(params, R, t), patient, normals(ci), toward_sensor, support, rng, config)
 
     def hypothesis(posture: str, heading: np.ndarray, params: BodyParams, ci: int) -> Hypothesis:
         """A refined start, scored: its visibility terms and what the faces seen say against it."""
@@ -449,8 +453,7 @@ def search_posture(
 
     def with_arms(h: Hypothesis, ci: int) -> Hypothesis:
         patient, ptree, scene_pts, scene_org = contexts[ci]
-        joints = dict(zip(JOINT_NAMES, body.posed(h.params).joints))
-        lying_on = support.plane if classify_posture(joints, support.up) in LYING_POSTURES else None
+        lying_on = support.plane if _posture(body.posed(h.params).joints, support.up) in LYING_POSTURES else None
         arms = place_arms(body, h.params, patient, scene_pts, scene_org, config.free_space_weight, ptree, lying_on)
         return hypothesis(h.posture, h.heading, arms.params, ci)
 
@@ -464,7 +467,9 @@ def search_posture(
     ranked = [h for h, c in refined + [hc for hc in hyps if id(hc[0]) not in chosen] if c == ci]
     margin = _margin(best, ranked, config)  # between the starts as the search compared them
     winner = best  # its place in the ranking goes to what it becomes below
-    bedding = _bedding(body, best, contexts[ci][0], support, rng, config) if config.remove_bedding else None
+    bedding = None
+    if config.remove_bedding:
+        bedding = _bedding(body, best, contexts[ci][0], normals(ci), support, rng, config)
     if bedding is not None:  # the patient without it, and the winner refined again on that
         off_bedding = ~bedding.contains(contexts[ci][0])
         candidates[ci] = candidates[ci][off_bedding]
@@ -491,6 +496,7 @@ def _bedding(
     body: BodyModel,
     best: Hypothesis,
     patient: np.ndarray,
+    normals: np.ndarray,
     support: Support,
     rng: np.random.Generator,
     config: SearchConfig,
@@ -504,9 +510,8 @@ def _bedding(
     if support.plane is None:
         return None
     posed = body.posed(best.params)
-    if classify_posture(dict(zip(JOINT_NAMES, posed.joints)), support.up) not in _HEAD_ON_PILLOW:
+    if _posture(posed.joints, support.up) not in _HEAD_ON_PILLOW:
         return None
-    normals = estimate_normals(patient, cKDTree(patient), config.refine_normal_neighbours)
     found = find_bedding(patient, normals, support.plane, rng, config.bedding)
     if found is None:
         return None
@@ -547,6 +552,11 @@ _HINTED: dict[str, tuple[str, ...]] = {
 }
 _HEAD_ON_PILLOW = ("supine", "prone")  # postures whose head alone rests on a pillow (see _bedding)
 _TEMPLATE_VERTICES = 3000  # vertices used while hypotheses are aligned and scored (a random subset)
+
+
+def _posture(joints: np.ndarray, up: np.ndarray) -> str:
+    """The posture (:data:`pipeline.postures.POSTURES`) that (J,3) joints show relative to ``up``."""
+    return classify_posture(dict(zip(JOINT_NAMES, joints)), up)
 
 
 def _configurations(posture_hint: str | None) -> tuple[str, ...]:
