@@ -100,6 +100,9 @@ class SearchConfig:
     refine: int = 4  # distinct hypotheses refined by a short fit (see posture_search._diverse)
     candidate_margin: float = 0.05  # m of cost by which a second person-sized object must beat the first to be fitted
     rigid_iterations: int = 12  # trimmed rigid ICP per hypothesis, before it is scored
+    # No posture family lowers the head more than this below the horizontal (W's +z is up), so
+    # no start is tried with it lower: an upright person's long axis is otherwise tried head-down.
+    max_head_down_deg: float = 30.0
     cluster_link: float = 0.04  # m, points closer than this belong to one object
     min_cluster_points: int = 400
     max_points: int = 20_000  # points used by the search (random subset)
@@ -108,7 +111,8 @@ class SearchConfig:
     find_faces: bool = True  # look for faces in the patient's colours (pipeline.registration.face_cue)
     support_min_fraction: float = 0.03  # of the points, for a horizontal plane to count as support
     seed: int = 0
-    place_arms: bool = True  # search the winner's arm layout (pipeline.registration.arm_placement)
+    place_legs: bool = True  # search the winner's leg layout (pipeline.registration.limb_placement)
+    place_arms: bool = True  # and then its arm layout
     facing_check: bool = True  # refine the winner turned around (front and back swapped) too; keep the better
     # Take a pillow the lying winner leaves unexplained out of the patient's points, and refine again.
     remove_bedding: bool = True

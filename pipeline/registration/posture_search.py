@@ -14,7 +14,7 @@ hypothesis is moved onto the patient by a rigid ICP and scored by the visibility
 points, and no observed point may lie behind the model along its sensor ray. The best of each
 kind (head end, side up) is sized to the patient and refined by a short fit; the best refined
 one wins. It is checked against itself turned around (front and back swapped, refined alike),
-its arms are searched (:mod:`pipeline.registration.arm_placement`), and the posture is read from
+its legs and arms are searched (:mod:`pipeline.registration.limb_placement`), and the posture is read from
 its joints.
 
 What the scene offers decides nothing by itself: a raised plane under the patient favours
@@ -36,7 +36,6 @@ from scipy.spatial.transform import Rotation
 from pipeline.body import JOINT_NAMES, BodyModel, BodyParams
 from pipeline.body.ik import limb_pose
 from pipeline.postures import FAMILIES, LYING_POSTURES, POSTURES, classify_posture
-from pipeline.registration.arm_placement import place_arms
 from pipeline.registration.bedding import Bedding, find_bedding, unexplained_share
 from pipeline.registration.config import SearchConfig
 from pipeline.registration.errors import RegistrationError
@@ -55,6 +54,7 @@ from pipeline.registration.fitting import (
     fit,
 )
 from pipeline.registration.icp import estimate_normals
+from pipeline.registration.limb_placement import place_limbs
 from pipeline.registration.scene_analysis import Support, analyse_support, within_outline
 from pipeline.registration.visibility import VisibilityTerms, solid_mask, visibility_terms
 
@@ -103,6 +103,9 @@ class SearchResult:
         head: The body model's head landmarks the faces are compared with.
         bedding: The bedding under the head taken out of the patient's points, if any
             (:mod:`pipeline.registration.bedding`).
+        candidate: Rank of the object fitted among the person-sized candidates (0: the largest,
+            most central one, where a capture centred on the patient puts the patient).
+        candidates: How many person-sized candidates were compared.
     """
 
     best: Hypothesis
@@ -115,6 +118,8 @@ class SearchResult:
     faces: list[FaceSighting] = field(default_factory=list)
     head: HeadLandmarks | None = None
     bedding: Bedding | None = None
+    candidate: int = 0
+    candidates: int = 1
 
 
 def _clusters(points: np.ndarray, link: float, min_points: int) -> list[np.ndarray]:
@@ -451,11 +456,17 @@ def search_posture(
         face = face_agreement(faces[ci], head, v).share
         return Hypothesis(posture, heading, params, terms, refined=True, face=face)
 
-    def with_arms(h: Hypothesis, ci: int) -> Hypothesis:
+    limbs = tuple(name for name, on in (("leg", config.place_legs), ("arm", config.place_arms)) if on)
+
+    def with_limbs(h: Hypothesis, ci: int) -> Hypothesis:
+        if not limbs:
+            return h
         patient, ptree, scene_pts, scene_org = contexts[ci]
         lying_on = support.plane if _posture(body.posed(h.params).joints, support.up) in LYING_POSTURES else None
-        arms = place_arms(body, h.params, patient, scene_pts, scene_org, config.free_space_weight, ptree, lying_on)
-        return hypothesis(h.posture, h.heading, arms.params, ci)
+        placed = place_limbs(
+            body, h.params, patient, scene_pts, scene_org, config.free_space_weight, ptree, lying_on, limbs
+        )
+        return hypothesis(h.posture, h.heading, placed.params, ci)
 
     refined: list[tuple[Hypothesis, int]] = []
     for h, ci in _diverse(hyps, config.refine):
@@ -478,18 +489,20 @@ def search_posture(
         normals_of.pop(ci, None)
         best = hypothesis(best.posture, best.heading, refine_start(_sized(body, best, patient, statures), ci), ci)
         notes.append(f"bedding under the head (a pillow, {bedding.area:.2f} m²) was taken out of the patient's points")
-    placed = with_arms(best, ci) if config.place_arms else best
+    placed = with_limbs(best, ci)
     facing = None
     if config.facing_check:
         twin = hypothesis(best.posture, -best.heading, refine_start(_turned_around(body, best.params), ci), ci)
-        twin = with_arms(twin, ci) if config.place_arms else twin
+        twin = with_limbs(twin, ci)
         facing = (placed.cost(config), twin.cost(config))
         if facing[1] < facing[0]:
             placed = twin
         margin = min(margin, abs(facing[1] - facing[0]))  # front or back: a close call is one too
     ranked = [placed if h is winner else h for h in ranked]
     best = placed
-    return SearchResult(best, ranked, support, sel[candidates[ci]], margin, notes, facing, faces[ci], head, bedding)
+    return SearchResult(
+        best, ranked, support, sel[candidates[ci]], margin, notes, facing, faces[ci], head, bedding, ci, len(candidates)
+    )
 
 
 def _bedding(
@@ -577,11 +590,15 @@ def _orientations(
 
     Rolling spans front and back and, with the lateral layouts, either side down; the long axis
     covers lying bodies whatever the support, ``up`` covers raised ones (a seated body's long
-    axis is its diagonal, so its trunk is also tried upright and along the long axis).
+    axis is its diagonal, so its trunk is also tried upright and along the long axis). The long
+    axis pointing down is left out where it lowers the head more than ``config.max_head_down_deg``
+    below the horizontal: no posture family does, and on a one-sided profile of a standing person
+    a head-down seated template can fit the outline better than any upright one (seen on real scans).
     """
     flat = patient - patient.mean(axis=0)
     _, _, vt = np.linalg.svd(flat, full_matrices=False)
-    axes = [vt[0], -vt[0]]
+    lowest = -np.sin(np.radians(config.max_head_down_deg))
+    axes = [a for a in (vt[0], -vt[0]) if a @ up >= lowest]
     lying_hint = posture_hint in LYING_POSTURES
     if not lying_hint and abs(vt[0] @ up) < 0.9:
         axes.append(up)  # an upright trunk when the long axis is not vertical already

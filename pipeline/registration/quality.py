@@ -16,6 +16,13 @@ scores as well as a right one. The gate measures what such a fit gets wrong:
 * ``left_right_consistent``: the points labelled left lie on the body's left;
 * ``support_plausible``: a lying body rests on a plane under it, a standing one on the floor,
   and none sinks into its support;
+* ``off_centre`` (prior-free start only): the body was fitted to a second person-sized object
+  rather than the one at the capture's centre, because that one fitted worse — a bystander, or
+  a patient the search could not fit;
+* ``facing_view_deg``: how far the sensors that saw the trunk were, at best, from the body's
+  front–back axis (0° straight in front or behind, 90° side-on). From a profile, a body and the
+  same body turned around explain the points almost alike (seen on real scans), so the
+  prior-free start's facing is not trusted beyond the limit;
 * ``posture_margin_mm`` (prior-free start only): how much better the winning start scored than
   the best start facing another way — a close call is not trusted;
 * ``faces_near_head`` / ``faces_disagreeing`` (prior-free start on a coloured cloud): faces
@@ -37,6 +44,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from pipeline.body import COARSE_PARTS, PART_INDEX, PosedBody
+from pipeline.geometry import normalize
 from pipeline.postures import LYING_POSTURES
 from pipeline.registration.face_cue import face_agreement
 from pipeline.registration.posture_search import SearchResult
@@ -58,6 +66,7 @@ class QualityThresholds:
     min_points_per_part: int = 30
     max_support_gap: float = 0.08  # m between a resting body's lowest point and its support
     min_side_agreement: float = 0.8
+    max_facing_view_deg: float = 70.0  # prior-free start: the trunk was seen no nearer its front or back than this
     min_posture_margin_mm: float = 5.0  # prior-free start: the best start of another facing scored this close
     max_face_disagreement: float = 0.5  # share of the faces seen near the head that it looks away from (below it)
 
@@ -79,6 +88,8 @@ class Quality:
     posture: str
     posture_margin_mm: float | None
     patient_points: int
+    off_centre: bool = False
+    facing_view_deg: float | None = None
     faces_near_head: int | None = None
     faces_disagreeing: int | None = None
     thresholds: QualityThresholds = field(default_factory=QualityThresholds)
@@ -139,6 +150,7 @@ def assess_quality(
     if len(obj) > _MAX_POINTS:
         obj = np.sort(rng.choice(obj, _MAX_POINTS, replace=False))
     patient = pts[obj]
+    assumed_sensor = origins is None
     if origins is None:
         origins = np.broadcast_to(np.median(patient, axis=0) + 2.0 * support.up, pts.shape)
     mesh = trimesh.Trimesh(body.vertices, body.faces, process=False)
@@ -197,6 +209,18 @@ def assess_quality(
     if not plausible:
         reasons.append(why)
 
+    if search is not None and search.candidate > 0:
+        reasons.append(
+            "the body was fitted to a person-sized object off the capture's centre, not to the central one "
+            "(which fitted worse): check that it is the patient, or capture the patient at the centre"
+        )
+    facing_view = None if assumed_sensor else _facing_view_deg(body, pts, origins, labels)
+    if search is not None and facing_view is not None and facing_view > t.max_facing_view_deg:
+        reasons.append(
+            f"the sensors saw the body only from the side ({facing_view:.0f}° off its front–back axis, "
+            f"limit {t.max_facing_view_deg:.0f}°): front and back are easily swapped from there — "
+            "check which way the patient faces, or add a view from the front"
+        )
     margin = None if search is None else 1000 * search.margin
     if margin is not None and margin < t.min_posture_margin_mm:
         reasons.append(
@@ -226,10 +250,28 @@ def assess_quality(
         posture=posture,
         posture_margin_mm=margin,
         patient_points=len(obj),
+        off_centre=search is not None and search.candidate > 0,
+        facing_view_deg=facing_view,
         faces_near_head=None if faces is None else faces.near,
         faces_disagreeing=None if faces is None else faces.disagreeing,
         thresholds=thresholds,
     )
+
+
+def _facing_view_deg(body: PosedBody, pts: np.ndarray, origins: np.ndarray, labels: np.ndarray) -> float | None:
+    """Angle (°) between the body's front–back axis and the nearest ray of a sensor that saw its trunk.
+
+    The trunk's points (labelled torso) name the sensors; their origins are rounded to a
+    centimetre, so a sensor seen from thousands of points counts once.
+    """
+    trunk = np.isin(labels, (PART_INDEX["upper_torso"], PART_INDEX["lower_torso"]))
+    if not trunk.any():
+        return None
+    left = body.joint("left_hip") - body.joint("right_hip") + body.joint("left_shoulder") - body.joint("right_shoulder")
+    anterior = normalize(np.cross(left, body.joint("neck") - body.joint("pelvis")))
+    sensors = np.unique(np.round(origins[trunk], 2), axis=0)
+    rays = normalize(sensors - body.joint("spine"))
+    return float(np.degrees(np.arccos(np.clip(np.max(np.abs(rays @ anterior)), 0.0, 1.0))))
 
 
 def _sides_agree(body: PosedBody, pts: np.ndarray, labels: np.ndarray, minimum: float) -> bool:

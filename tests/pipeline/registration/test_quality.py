@@ -108,3 +108,39 @@ def test_a_body_looking_away_from_the_face_seen_is_refused(body_registrations):
 
 def test_without_the_prior_free_start_no_faces_are_measured(body_registrations):
     assert body_registrations["supine"][1].quality.faces_near_head is None
+
+
+def test_a_body_fitted_to_an_object_off_the_capture_centre_is_refused_by_name(body_registrations):
+    # The search fell back to a second person-sized object because the central one fitted worse:
+    # a bystander, or a patient it could not fit. The fit itself may be good; the choice is not sure.
+    case, reg, pts, origins, eligible = _inputs(body_registrations)
+    central, _ = _search_with_faces(reg, eligible, [])
+    q = assess_quality(reg.body, pts, origins, reg.point_labels, eligible, reg.support, "supine", central)
+    assert q.ok, q.reasons
+    assert not q.off_centre
+    beside = dataclasses.replace(central, candidate=1, candidates=2)
+    q = assess_quality(reg.body, pts, origins, reg.point_labels, eligible, reg.support, "supine", beside)
+    assert not q.ok
+    assert q.off_centre and q.to_json()["off_centre"] is True
+    assert any("off the capture's centre" in r for r in q.reasons)
+
+
+def test_a_prior_free_fit_seen_only_from_the_side_is_not_trusted(body_registrations):
+    # From a profile a body and the same body turned around explain the points almost alike, so
+    # the prior-free start's facing cannot be trusted there, however well the body fits.
+    case, reg, pts, origins, eligible = _inputs(body_registrations)
+    search, _ = _search_with_faces(reg, eligible, [])
+    q = assess_quality(reg.body, pts, origins, reg.point_labels, eligible, reg.support, "supine", search)
+    assert q.ok, q.reasons
+    assert q.facing_view_deg < 60  # the simulated headset looked down onto the supine chest, obliquely
+
+    body = reg.body
+    left = body.joint("left_shoulder") - body.joint("right_shoulder")
+    side_on = np.broadcast_to(body.joint("spine") + 2.0 * left / np.linalg.norm(left), origins.shape)
+    q = assess_quality(body, pts, side_on, reg.point_labels, eligible, reg.support, "supine", search)
+    assert q.facing_view_deg > 80
+    assert not q.ok
+    assert any("only from the side" in r for r in q.reasons)
+    # A start from priors gets its facing from the views' mesh recovery: measured, not gated.
+    q = assess_quality(body, pts, side_on, reg.point_labels, eligible, reg.support, "supine")
+    assert not any("only from the side" in r for r in q.reasons)
