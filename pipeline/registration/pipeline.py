@@ -240,8 +240,12 @@ def register_body(
             )
         steps("fitting")
         with timer("fitting"):
+            # A point-cloud prior is a template placed on the same points: its unseen surface is the
+            # template's guess, not knowledge an RGB model brings, so its orphans pull toward nothing.
+            # Without the pull the simulated prior-free torso median went 13.4 → 10.3 mm (SIMULATION).
+            orphan_weight = 0.0 if search is not None else config.fit.w_orphans
             params, log, labels, orphans = _fit_cloud(
-                body, fused, pts, labels, patient, bed, config, rng, lambda f: steps("fitting", f)
+                body, fused, pts, labels, patient, bed, config, orphan_weight, rng, lambda f: steps("fitting", f)
             )
 
     posed = body.posed(params)
@@ -314,10 +318,12 @@ def _fit_cloud(
     eligible: np.ndarray,
     bed: Plane | None,
     config: RegistrationConfig,
+    orphan_weight: float,
     rng: np.random.Generator,
     progress,
 ) -> tuple[BodyParams, FitLog, np.ndarray, np.ndarray]:
-    """Fit the body to the segmented point cloud (L_bparts) and the orphans (L_orphans).
+    """Fit the body to the segmented point cloud (L_bparts) and the orphans (L_orphans, weighted
+    ``orphan_weight``; 0 leaves the term out, the orphans are still found and returned).
 
     Returns the parameters, the log, the final labels and orphans. With ``fit.resegment`` the points are
     labelled again from the body fitted after the torso stage — it lies closer to the cloud than any
@@ -347,9 +353,9 @@ def _fit_cloud(
         )
         keep = keep_all if len(keep_all) <= fc.max_points else rng.choice(keep_all, fc.max_points, replace=False)
         terms: list[TermSpec] = [SurfaceTerm("bparts", pts[keep], labels[keep], fc.w_bparts)]
-        if len(orphans):
+        if len(orphans) and orphan_weight > 0:
             take = orphans if len(orphans) <= fc.max_orphans else rng.choice(orphans, fc.max_orphans, replace=False)
-            terms.append(SurfaceTerm("orphans", reference.vertices[take], reference.part_labels[take], fc.w_orphans))
+            terms.append(SurfaceTerm("orphans", reference.vertices[take], reference.part_labels[take], orphan_weight))
         terms += [PosePull(fused.params.pose, fc.w_pose), PosePrior(fc.w_pose_prior), ShapePenalty(fc.w_shape)]
         if bed is not None:
             terms.append(BedSupport(bed.normal, bed.offset - fc.support_depth[0], sum(fc.support_depth), fc.w_support))

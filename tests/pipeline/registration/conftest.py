@@ -30,9 +30,9 @@ def body_registrations(supine_case, lateral_case):
 
 @pytest.fixture(scope="session")
 def pointcloud_results(supine_case, lateral_case):
-    """Registrations of both captures with their priors removed: the point cloud alone."""
+    """The registration stages on both captures with their priors removed: the point cloud alone."""
     out = {}
     for case in (supine_case, lateral_case):
         bare = dataclasses.replace(case.capture, priors=(), posture_hint=None)
-        out[case.config.posture] = (case, register(bare, RegistrationConfig(priors="pointcloud")))
+        out[case.config.posture] = (case, register_body(bare, RegistrationConfig(priors="pointcloud")))
     return out

@@ -164,5 +164,15 @@ def test_the_prior_free_fit_gives_the_pillow_to_no_body_part(pointcloud_results)
     assert np.mean(case.point_objects[labelled] == OBJECT_INDEX["bed"]) < 0.03
 
 
+def test_a_prior_free_fit_pulls_no_unseen_surface_toward_its_template(pointcloud_results, body_registrations):
+    # The orphan term brings an RGB prior's view of the surface the cloud misses; a template
+    # placed on that same cloud knows nothing there, so it pulls nowhere (orphans still reported).
+    _, prior_free = pointcloud_results["supine"]
+    _, with_priors = body_registrations["supine"]
+    assert len(prior_free.orphans) > 0
+    assert "orphans" not in prior_free.fit_log.terms
+    assert with_priors.fit_log.terms["orphans"] > 0
+
+
 def test_labels_cover_the_capture(supine_case, supine_result):
     assert supine_result.point_labels.shape == (len(supine_case.capture.pointcloud),)
