@@ -105,7 +105,6 @@ class SearchResult:
             (:mod:`pipeline.registration.bedding`).
         candidate: Rank of the object fitted among the person-sized candidates (0: the largest,
             most central one, where a capture centred on the patient puts the patient).
-        candidates: How many person-sized candidates were compared.
     """
 
     best: Hypothesis
@@ -119,7 +118,6 @@ class SearchResult:
     head: HeadLandmarks | None = None
     bedding: Bedding | None = None
     candidate: int = 0
-    candidates: int = 1
 
 
 def _clusters(points: np.ndarray, link: float, min_points: int) -> list[np.ndarray]:
@@ -500,9 +498,7 @@ def search_posture(
         margin = min(margin, abs(facing[1] - facing[0]))  # front or back: a close call is one too
     ranked = [placed if h is winner else h for h in ranked]
     best = placed
-    return SearchResult(
-        best, ranked, support, sel[candidates[ci]], margin, notes, facing, faces[ci], head, bedding, ci, len(candidates)
-    )
+    return SearchResult(best, ranked, support, sel[candidates[ci]], margin, notes, facing, faces[ci], head, bedding, ci)
 
 
 def _bedding(

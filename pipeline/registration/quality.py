@@ -209,7 +209,8 @@ def assess_quality(
     if not plausible:
         reasons.append(why)
 
-    if search is not None and search.candidate > 0:
+    off_centre = search is not None and search.candidate > 0
+    if off_centre:
         reasons.append(
             "the body was fitted to a person-sized object off the capture's centre, not to the central one "
             "(which fitted worse): check that it is the patient, or capture the patient at the centre"
@@ -250,7 +251,7 @@ def assess_quality(
         posture=posture,
         posture_margin_mm=margin,
         patient_points=len(obj),
-        off_centre=search is not None and search.candidate > 0,
+        off_centre=off_centre,
         facing_view_deg=facing_view,
         faces_near_head=None if faces is None else faces.near,
         faces_disagreeing=None if faces is None else faces.disagreeing,

@@ -118,7 +118,7 @@ def test_a_body_fitted_to_an_object_off_the_capture_centre_is_refused_by_name(bo
     q = assess_quality(reg.body, pts, origins, reg.point_labels, eligible, reg.support, "supine", central)
     assert q.ok, q.reasons
     assert not q.off_centre
-    beside = dataclasses.replace(central, candidate=1, candidates=2)
+    beside = dataclasses.replace(central, candidate=1)
     q = assess_quality(reg.body, pts, origins, reg.point_labels, eligible, reg.support, "supine", beside)
     assert not q.ok
     assert q.off_centre and q.to_json()["off_centre"] is True
