@@ -246,6 +246,15 @@ class BodyModel(abc.ABC):
 
     def forward(self, params: BodyParams) -> BodyOutput:
         """Posed mesh and joints in W (differentiable in every parameter)."""
+        return self.placed(self.in_body_frame(params), params)
+
+    def in_body_frame(self, params: BodyParams) -> BodyOutput:
+        """Posed mesh and joints in B, pelvis at the origin: what the pose and shape decide.
+
+        With :meth:`placed`, this is :meth:`forward` in two halves: a fit that moves only the
+        global transform computes this once and places it at every step, instead of posing the
+        whole model again.
+        """
         B = params.batch_size
         if params.pose.shape != (B, len(POSE_JOINTS), 3):
             raise BodyModelError(f"pose must have shape ({B}, {len(POSE_JOINTS)}, 3), got {tuple(params.pose.shape)}")
@@ -261,8 +270,13 @@ class BodyModel(abc.ABC):
         v, j = self._posed_in_body_frame(
             params.pose.to(self.dtype), params.shape.to(self.dtype), params.local_shape.to(self.dtype)
         )
+        return BodyOutput(vertices=v, joints=j)
+
+    def placed(self, in_body_frame: BodyOutput, params: BodyParams) -> BodyOutput:
+        """A body posed in B (:meth:`in_body_frame`) moved into W by ``params``' global transform."""
         R = params.R_world_body().to(self.dtype)
         t = params.translation.to(self.dtype)[:, None]
+        v, j = in_body_frame.vertices, in_body_frame.joints
         return BodyOutput(vertices=v @ R.transpose(1, 2) + t, joints=j @ R.transpose(1, 2) + t)
 
     __call__ = forward

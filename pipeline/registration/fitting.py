@@ -29,7 +29,7 @@ import torch
 import trimesh
 from scipy.spatial import cKDTree
 
-from pipeline.body import PART_INDEX, PART_NAMES, POSE_JOINTS, BodyModel, BodyParams
+from pipeline.body import PART_INDEX, PART_NAMES, POSE_JOINTS, BodyModel, BodyOutput, BodyParams
 
 AXIAL_JOINTS = ("spine_lower", "spine_middle", "spine_upper", "neck", "head", "left_collar", "right_collar")
 TORSO_PART_IDS = (PART_INDEX["upper_torso"], PART_INDEX["lower_torso"])
@@ -459,9 +459,19 @@ class _Variables:
             self.shape.copy_(torch.maximum(torch.minimum(self.shape, self.hi), self.lo))
 
 
-def _pose(body: BodyModel, params: BodyParams, terms: Sequence[LossTerm], rematch: bool) -> Posed:
-    """The model at ``params``; with ``rematch``, every term's correspondences updated to it."""
-    out = body(params)
+def _pose(
+    body: BodyModel,
+    params: BodyParams,
+    terms: Sequence[LossTerm],
+    rematch: bool,
+    in_body_frame: BodyOutput | None = None,
+) -> Posed:
+    """The model at ``params``; with ``rematch``, every term's correspondences updated to it.
+
+    ``in_body_frame``: the body already posed in B at ``params``' pose and shape, when only the
+    global transform is free (it is then only moved, an exact shortcut).
+    """
+    out = body(params) if in_body_frame is None else body.placed(in_body_frame, params)
     posed = Posed(params, out.vertices[0], out.joints[0])
     if rematch:
         vertices = posed.vertices.detach().double().numpy()
@@ -513,9 +523,13 @@ def fit(
             continue
         mask = x.pose_mask(stage.free)
         optimiser = torch.optim.Adam(tensors, lr=stage.lr)
+        rigid = None
+        if stage.free in GLOBAL:  # pose and shape fixed: the body is posed once and only moved
+            with torch.no_grad():
+                rigid = body.in_body_frame(x.params())
         first = last = float("nan")
         for it in range(stage.iterations):
-            posed = _pose(body, x.params(), bound, rematch=it % settings.correspondence_every == 0)
+            posed = _pose(body, x.params(), bound, it % settings.correspondence_every == 0, rigid)
             values = list(_values(bound, posed).values())
             loss = values[0]
             for value in values[1:]:  # in order, as sum() would (and typed as a tensor)

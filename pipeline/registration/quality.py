@@ -52,6 +52,7 @@ from pipeline.registration.scene_analysis import Support
 from pipeline.registration.visibility import solid_mask, surface_distance, visibility_terms
 
 _MAX_POINTS = 20_000  # points scored (random subset): the gate is a statistic, not a per-point check
+_GRAPH_POINTS = 12_000  # points whose 4 cm neighbourhood graph finds the object the fit claims
 
 
 @dataclass(frozen=True)
@@ -103,18 +104,29 @@ class Quality:
 
 
 def _claimed_object(pts: np.ndarray, eligible: np.ndarray, labels: np.ndarray, body: PosedBody) -> np.ndarray:
-    """Indices of the object the fit claims: off-support points connected to the labelled ones near the body."""
+    """Indices of the object the fit claims: off-support points connected to the labelled ones near the body.
+
+    The objects are the connected groups (4 cm links) of a subset of the points, and every other
+    point joins the group of its nearest subset point: the graph over all of them had cost half the
+    gate's time (docs/profile.md) and 12 000 points a few centimetres apart hold the same groups.
+    """
     near = np.flatnonzero(eligible & (cKDTree(body.vertices).query(pts, distance_upper_bound=0.4)[0] < 0.4))
     if len(near) == 0:
         return near
     rng = np.random.default_rng(0)
     if len(near) > 40_000:
         near = np.sort(rng.choice(near, 40_000, replace=False))
-    tree = cKDTree(pts[near])
-    _, comp = connected_components(tree.sparse_distance_matrix(tree, 0.04, output_type="coo_matrix"), directed=False)
+    nodes = near if len(near) <= _GRAPH_POINTS else np.sort(rng.choice(near, _GRAPH_POINTS, replace=False))
+    tree = cKDTree(pts[nodes])
+    _, node_comp = connected_components(
+        tree.sparse_distance_matrix(tree, 0.04, output_type="coo_matrix"), directed=False
+    )
+    dist, nearest = tree.query(pts[near], distance_upper_bound=0.04)
+    comp = np.where(np.isfinite(dist), node_comp[np.minimum(nearest, len(nodes) - 1)], -1)
     labelled = labels[near] >= 0
-    claimed = np.bincount(comp[labelled], minlength=comp.max() + 1) > 50  # components the fit took points from
-    return near[claimed[comp] | labelled]
+    # The groups the fit took points from.
+    claimed = np.bincount(comp[labelled & (comp >= 0)], minlength=node_comp.max() + 1) > 50
+    return near[((comp >= 0) & claimed[np.maximum(comp, 0)]) | labelled]
 
 
 def assess_quality(

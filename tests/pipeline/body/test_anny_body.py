@@ -49,6 +49,22 @@ def test_global_transform_is_rigid(anny):
     assert torch.allclose(moved, base @ R.T + t, atol=1e-5)
 
 
+def test_posing_in_the_body_frame_then_placing_is_the_forward_pass(anny):
+    # The fit poses the body once for a stage that moves only the global transform: the two
+    # halves must give the forward pass exactly, and the placed half must carry its gradients.
+    g = torch.Generator().manual_seed(0)
+    p = anny.default_params(batch_size=2)
+    p.pose = 0.2 * torch.randn(p.pose.shape, generator=g)
+    p = p.with_transform(roma.rotvec_to_rotmat(torch.randn(2, 3, generator=g)), torch.randn(2, 3, generator=g))
+    p.global_orient.requires_grad_(True)
+    local = anny.in_body_frame(p)
+    assert torch.allclose(local.joints[:, JOINT_INDEX["pelvis"]], torch.zeros(2, 3), atol=1e-5), "pelvis at B's origin"
+    placed, full = anny.placed(local, p), anny(p)
+    assert torch.equal(placed.vertices, full.vertices) and torch.equal(placed.joints, full.joints)
+    placed.vertices.sum().backward()
+    assert p.global_orient.grad is not None and p.global_orient.grad.abs().sum() > 0
+
+
 def test_elbow_rotation_moves_only_that_forearm(anny):
     p = anny.default_params()
     rest = anny(p).vertices[0]

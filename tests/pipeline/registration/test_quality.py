@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from pipeline.body import PosedBody, load_body_model
 from pipeline.registration.face_cue import FaceSighting, HeadLandmarks
 from pipeline.registration.posture_search import Hypothesis, SearchResult
-from pipeline.registration.quality import assess_quality
+from pipeline.registration.quality import _claimed_object, assess_quality
 from pipeline.registration.scene_analysis import support_mask
 from pipeline.registration.visibility import VisibilityTerms
 
@@ -144,3 +144,17 @@ def test_a_prior_free_fit_seen_only_from_the_side_is_not_trusted(body_registrati
     # A start from priors gets its facing from the views' mesh recovery: measured, not gated.
     q = assess_quality(body, pts, side_on, reg.point_labels, eligible, reg.support, "supine")
     assert not any("only from the side" in r for r in q.reasons)
+
+
+def test_the_object_a_fit_claims_holds_all_its_points_and_none_of_furniture_apart(anny):
+    # More points than the neighbourhood graph takes: the rest join the group of their nearest node.
+    body = anny.posed(anny.default_params())
+    on_body = body.trimesh().sample(30_000, seed=0)
+    rng = np.random.default_rng(0)
+    right_end = body.vertices[:, 0].max()
+    chair = rng.uniform([0, 0, 0], [0.4, 0.4, 0.8], (15_000, 3)) + [right_end + 0.12, -0.2, -0.8]  # 12 cm beside
+    pts = np.vstack([on_body, chair])
+    labels = np.full(len(pts), -1)
+    labels[: len(on_body) : 3] = 2  # a third of the body's points were labelled by the segmentation
+    claimed = _claimed_object(pts, np.ones(len(pts), bool), labels, body)
+    assert np.array_equal(claimed, np.arange(len(on_body)))
