@@ -419,7 +419,7 @@ class _Variables:
 
     def __init__(self, body: BodyModel, init: BodyParams):
         dtype = body.dtype
-        self.R0 = init.R_world_body().detach().to(dtype)
+        self.orient0 = init.global_orient.detach().to(dtype)
         self.d_orient = torch.zeros(1, 3, dtype=dtype, requires_grad=True)
         self.translation = init.translation.detach().to(dtype).clone().requires_grad_(True)
         self.pose = init.pose.detach().to(dtype).clone().requires_grad_(True)
@@ -429,8 +429,10 @@ class _Variables:
         self.axial_rows = torch.tensor([n in AXIAL_JOINTS for n in POSE_JOINTS], dtype=dtype)[None, :, None]
 
     def params(self) -> BodyParams:
-        R = roma.rotvec_to_rotmat(self.d_orient) @ self.R0
-        return BodyParams(roma.rotmat_to_rotvec(R), self.translation, self.pose, self.shape, self.local)
+        # R_world_body = R(d_orient) · R0, composed through quaternions: the axis-angle of the
+        # product matrix (roma's Horn eigenvector) took 2–4 ms of every step with its backward.
+        orient = roma.rotvec_composition([self.d_orient, self.orient0])
+        return BodyParams(orient, self.translation, self.pose, self.shape, self.local)
 
     def free(self, groups: ParamGroup) -> list[torch.Tensor]:
         tensors = []
