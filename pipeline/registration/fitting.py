@@ -525,13 +525,13 @@ def fit(
             continue
         mask = x.pose_mask(stage.free)
         optimiser = torch.optim.Adam(tensors, lr=stage.lr)
-        rigid = None
+        posed_in_b = None
         if stage.free in GLOBAL:  # pose and shape fixed: the body is posed once and only moved
             with torch.no_grad():
-                rigid = body.in_body_frame(x.params())
+                posed_in_b = body.in_body_frame(x.params())
         first = last = float("nan")
         for it in range(stage.iterations):
-            posed = _pose(body, x.params(), bound, it % settings.correspondence_every == 0, rigid)
+            posed = _pose(body, x.params(), bound, it % settings.correspondence_every == 0, posed_in_b)
             values = list(_values(bound, posed).values())
             loss = values[0]
             for value in values[1:]:  # in order, as sum() would (and typed as a tensor)

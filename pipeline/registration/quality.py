@@ -121,12 +121,12 @@ def _claimed_object(pts: np.ndarray, eligible: np.ndarray, labels: np.ndarray, b
     _, node_comp = connected_components(
         tree.sparse_distance_matrix(tree, 0.04, output_type="coo_matrix"), directed=False
     )
-    dist, nearest = tree.query(pts[near], distance_upper_bound=0.04)
-    comp = np.where(np.isfinite(dist), node_comp[np.minimum(nearest, len(nodes) - 1)], -1)
+    dist, nearest = tree.query(pts[near])
+    comp, joined = node_comp[nearest], dist < 0.04  # a point farther from every node joins no group
     labelled = labels[near] >= 0
     # The groups the fit took points from.
-    claimed = np.bincount(comp[labelled & (comp >= 0)], minlength=node_comp.max() + 1) > 50
-    return near[((comp >= 0) & claimed[np.maximum(comp, 0)]) | labelled]
+    claimed = np.bincount(comp[labelled & joined], minlength=node_comp.max() + 1) > 50
+    return near[(joined & claimed[comp]) | labelled]
 
 
 def assess_quality(
