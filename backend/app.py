@@ -28,7 +28,7 @@ from backend.context import AppContext
 from backend.http_errors import ConsoleMount, JsonTooLarge, allowed_methods, too_large_message, validation_issues
 from backend.registrations import RegisterFn
 from backend.routes import captures, jobs, scene, sessions, system, targets, webrtc
-from backend.scenes import SceneRegistry, SceneTickets
+from backend.scenes import SceneRegistry, SceneRequests, SceneTickets
 from backend.settings import Settings
 from backend.storage import StorageFull
 from pipeline.errors import PipgError
@@ -104,6 +104,7 @@ def create_app(
     # Outside the lifespan: whoever runs a console in this process registers it, before or after start-up.
     app.state.scenes = SceneRegistry()
     app.state.scene_tickets = SceneTickets()
+    app.state.scene_requests = SceneRequests()
 
     @app.exception_handler(PipgError)
     async def pipg_error(request: Request, exc: PipgError) -> JSONResponse:

@@ -16,13 +16,15 @@ expired by then; the expert token never appears there.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import hashlib
 import hmac
 import secrets
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 from backend.exposure import is_loopback
@@ -33,6 +35,9 @@ TICKET_TTL_S = 30.0
 MAX_TICKETS_PER_SESSION = 8
 #: Every ticket starts with this (tells it apart from a session token in a log).
 TICKET_PREFIX = "pipgscene_"
+#: Scene requests waiting for a slow console, per follower; beyond this the oldest are dropped (a
+#: selection is superseded by the next one anyway).
+MAX_PENDING_REQUESTS = 64
 
 
 @dataclass(frozen=True)
@@ -161,3 +166,62 @@ class SceneTickets:
 
 def _digest(ticket: str) -> str:
     return hashlib.sha256(ticket.encode("utf-8")).hexdigest()
+
+
+@dataclass(frozen=True)
+class SceneRequest:
+    """The expert page asks its own viewer of the 3D console to select (and frame) a target.
+
+    Attributes:
+        seq: Increasing number of the request (per service).
+        viewer: The viewer's id, as its panel publishes it to the page.
+        plane: The plane to select, or None to clear the selection.
+    """
+
+    seq: int
+    viewer: str
+    plane: str | None
+
+
+class SceneRequests:
+    """Passes the expert page's requests for its viewer to the session's 3D console.
+
+    The page selects a target; the scene must select and frame it for the same person. The console is a
+    client of the service, not a server the page can reach, so the service relays: the page posts a
+    request, the console follows a stream of them (``GET .../scene/requests``). Nothing is stored: a
+    request with no console following reaches nobody, and the page is told so.
+
+    Used on the service's event loop only (the routes that post and follow are coroutines).
+    """
+
+    def __init__(self) -> None:
+        self._followers: dict[str, set[asyncio.Queue[SceneRequest]]] = {}
+        self._seq = 0
+
+    @contextlib.contextmanager
+    def follow(self, session_id: str) -> Iterator[asyncio.Queue[SceneRequest]]:
+        """A queue that receives ``session_id``'s requests while the ``with`` block lasts."""
+        queue: asyncio.Queue[SceneRequest] = asyncio.Queue(MAX_PENDING_REQUESTS)
+        self._followers.setdefault(session_id, set()).add(queue)
+        try:
+            yield queue
+        finally:
+            followers = self._followers.get(session_id, set())
+            followers.discard(queue)
+            if not followers:
+                self._followers.pop(session_id, None)
+
+    def publish(self, session_id: str, viewer: str, plane: str | None) -> int:
+        """Send a request to every console following ``session_id``; returns how many it reached."""
+        self._seq += 1
+        request = SceneRequest(self._seq, viewer, plane)
+        followers = self._followers.get(session_id, set())
+        for queue in followers:
+            if queue.full():  # a stalled follower: the oldest request is superseded anyway
+                queue.get_nowait()
+            queue.put_nowait(request)
+        return len(followers)
+
+    def following(self, session_id: str) -> int:
+        """How many consoles follow ``session_id``'s requests."""
+        return len(self._followers.get(session_id, ()))

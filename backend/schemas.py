@@ -20,7 +20,17 @@ from backend.storage import (
     RegistrationRecord,
 )
 from backend.webrtc.messages import ProtocolError, rigid_transform
-from pipeline.spec import JobStateName, Mode, Posture, Preset, PriorsName, ResultFile, SessionRole, TargetStateName
+from pipeline.spec import (
+    PLANES,
+    JobStateName,
+    Mode,
+    Posture,
+    Preset,
+    PriorsName,
+    ResultFile,
+    SessionRole,
+    TargetStateName,
+)
 
 Matrix4 = list[list[float]]
 
@@ -55,6 +65,11 @@ class Health(BaseModel):
 class PlaneSpec(BaseModel):
     plane: str = Field(description="scan-plane name (docs/conventions.md)")
     title: str = Field(description="the view's name as the console and the page show it")
+    marker: str = Field(
+        description="where the probe's orientation marker points, in words and as a clock position on the chest "
+        "(12:00 cephalad, 3:00 the patient's left), e.g. \"toward the patient's right shoulder (10:30)\""
+    )
+    expected_view: str = Field(description="what the ultrasound image shows when the probe is right")
 
 
 class Spec(BaseModel):
@@ -330,6 +345,30 @@ class SdpAnswer(BaseModel):
         description="role of each video m-line, in order: for the headset what the backend will treat each "
         "track as; for an expert what it will receive on each (null: inactive)"
     )
+
+
+#: A viewer's id as the 3D console publishes it (``secrets.token_urlsafe``).
+VIEWER_ID_PATTERN = r"^[A-Za-z0-9_-]{8,64}$"
+
+
+class SceneSelect(BaseModel):
+    """The expert page's selection, for its own viewer of the 3D scene."""
+
+    model_config = ConfigDict(extra="forbid")
+    plane: str | None = Field(
+        max_length=40, description="the scan plane to select and frame (docs/conventions.md); null clears it"
+    )
+
+    @field_validator("plane")
+    @classmethod
+    def _known_plane(cls, value: str | None) -> str | None:
+        if value is not None and value not in PLANES:
+            raise ValueError(f"unknown scan plane {value!r}; planes: {', '.join(PLANES)}")
+        return value
+
+
+class SceneSelectResult(BaseModel):
+    delivered: bool = Field(description="a 3D console follows this session's requests and was sent this one")
 
 
 class SceneTicket(BaseModel):

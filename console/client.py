@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import tempfile
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,7 @@ from console.state import (
     JobStatus,
     SessionStatus,
     TargetState,
+    ViewerRequest,
 )
 from pipeline.spec import RESULT_FILES
 
@@ -188,7 +190,28 @@ class BackendClient:
         Yields the job's state now and after every change. ``timeout`` bounds the wait
         for each line (the service sends keep-alives every 15 s).
         """
-        path = f"/api/jobs/{job_id}/events"
+        for data in self._events(f"/api/jobs/{job_id}/events", timeout):
+            yield JobStatus.from_json(data)
+
+    def scene_requests(self, stop: threading.Event | None = None, timeout: float = 30.0) -> Iterator[ViewerRequest]:
+        """Follow ``GET .../scene/requests`` (server-sent events): the page's selections for its viewers.
+
+        Yields each request as it comes; returns when ``stop`` is set (checked at every line: the
+        service sends a keep-alive every 2 s) or the service ends the stream.
+
+        Raises:
+            BackendError: the service refused (401, 403...).
+            ConsoleError: the stream broke (the service stopped, the link dropped).
+        """
+        for data in self._events(f"{self._s}/scene/requests", timeout, stop):
+            yield ViewerRequest.from_json(data)
+
+    def _events(self, path: str, timeout: float, stop: threading.Event | None = None) -> Iterator[Any]:
+        """The JSON ``data`` of each server-sent event of ``GET path``, until the stream ends or ``stop`` is set.
+
+        httpx reads the lines; the event framing (``data:`` lines, a blank line ending an event) is a few
+        lines here rather than a dependency.
+        """
         try:
             with self._http.stream(
                 "GET", path, headers={"Accept": "text/event-stream"}, timeout=httpx.Timeout(10.0, read=timeout)
@@ -198,10 +221,12 @@ class BackendClient:
                     raise BackendError("GET", path, r.status_code, _detail(r))
                 data: list[str] = []
                 for line in r.iter_lines():
+                    if stop is not None and stop.is_set():
+                        return
                     if line.startswith("data:"):
                         data.append(line[5:].strip())
                     elif line == "" and data:
-                        yield JobStatus.from_json(json.loads("\n".join(data)))
+                        yield json.loads("\n".join(data))
                         data = []
         except httpx.HTTPError as e:
             raise ConsoleError(f"GET {path}: the event stream broke ({type(e).__name__}: {e})") from None

@@ -1,25 +1,34 @@
-"""The viser GUI panel of a session: status, registration progress, the plane list, approve/reject,
-fine adjustment on the skin, re-run registration, layer toggles.
+"""One viewer's panel in the session's 3D console: status, the selected target, fine adjustment on the
+skin, layers.
 
-A low-confidence registration (its quality check failed) shows a red banner with the
-reasons under the header, a red notification to every viewer, and an *Override reason*
-field: Approve then sends an override with that reason (the service refuses one without),
-so that nobody approves such a target without having read the warning and said why.
+Every browser tab that shows the scene is a viewer with a panel of its own (viser's per-client GUI):
+its selection, layers, camera and adjustment gizmo are its own, so that one expert's clicks never
+change what another sees.
 
-:class:`SessionGui` owns the panel and the adjustment gizmo; it draws with
-:class:`~console.scene.SessionScene` and acts through :class:`ConsoleActions`
-(implemented by :mod:`console.server` with the backend client). It never talks
-HTTP itself. Viser runs GUI callbacks in a thread pool; the panel's own state is
-guarded by one lock.
+The panel decides nothing. The page beside the scene holds the one set of actions (Approve, Reject,
+Re-run), with their confirmations; the panel and the page are linked per viewer:
+
+- the panel publishes this viewer's id, selection and adjusted pose in a small tag at its top
+  (:data:`VIEWER_TAG`, ``data-pipg-*`` attributes), which the page (same origin as the embedded
+  scene) reads: selecting here selects on the page, and the page offers *Approve adjusted pose*;
+- the page's selection reaches this viewer through the service (``POST .../scene/viewers/{id}/select``,
+  relayed to the console as a scene request), and :meth:`SessionGui.select` frames it.
+
+A low-confidence registration (its quality check failed) shows a red banner with the reasons and a
+red notification; the page asks for the override's reason when the expert approves.
+
+:class:`SessionGui` owns the panel and the adjustment gizmo and draws with its viewer's
+:class:`~console.scene.SessionScene`. It never talks HTTP. Viser runs GUI callbacks in a thread pool;
+the panel's own state is guarded by one lock.
 """
 
 from __future__ import annotations
 
 import html
-import logging
+import json
 import threading
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Protocol, TypeAlias
+from typing import TYPE_CHECKING, TypeAlias
 
 import numpy as np
 
@@ -34,12 +43,8 @@ from console.state import (
     SessionStatus,
     TargetState,
 )
-from pipeline.geometry import (
-    invert_transform,
-    make_transform,
-    matrix_to_wxyz,
-    wxyz_to_matrix,
-)
+from pipeline.geometry import invert_transform, make_transform, matrix_to_wxyz, wxyz_to_matrix
+from pipeline.guidance import RULES, marker_description
 from pipeline.spec import PLANE_TITLES
 
 if TYPE_CHECKING:  # viser is imported by the console's server only, when it starts
@@ -51,7 +56,10 @@ if TYPE_CHECKING:  # viser is imported by the console's server only, when it sta
 #: What viser passes to a button's ``on_click`` callback.
 ButtonEvent: TypeAlias = "viser.GuiEvent[viser.GuiButtonHandle]"
 
-log = logging.getLogger(__name__)
+#: The panel's width (px): narrow, so that the scene keeps most of a laptop screen (the page holds the details).
+PANEL_WIDTH = 240
+#: The attribute that marks the panel's link tag; the page finds it with ``[data-pipg-viewer]``.
+VIEWER_TAG = "data-pipg-viewer"
 
 LAYER_LABELS = {
     "pointcloud": "Body points",
@@ -66,44 +74,33 @@ LAYER_LABELS = {
 }
 
 
-class ConsoleActions(Protocol):
-    """What the panel asks its owner to do; each returns a short message for the expert.
-
-    Raising :class:`~console.state.ConsoleError` reports a refusal (shown as a red notification).
-
-    Attributes:
-        max_adjustment_m: The service's limit (m) on an adjusted pose's distance from its proposal
-            (``GET /api/spec``): the panel offers no approval beyond it.
-    """
-
-    max_adjustment_m: float
-
-    def approve(
-        self, plane: str, T_world_probe: np.ndarray | None = None, override_reason: str | None = None
-    ) -> str: ...
-
-    def reject(self, plane: str) -> str: ...
-
-    def rerun_registration(self) -> str: ...
-
-
 def plane_title(plane: str) -> str:
     return PLANE_TITLES.get(plane, plane)
 
 
 class SessionGui:
-    """The control panel of one session's viser server.
+    """The panel of one viewer of a session's 3D console.
 
     Args:
-        server: The ``viser.ViserServer``.
-        scene: The session's scene.
-        actions: What the buttons do.
+        client: The viewer's viser client handle (its GUI and camera are this panel's).
+        scene: The viewer's scene (drawn on ``client.scene``).
+        viewer_id: This viewer's id, published for the page (random: the page uses it to address this
+            viewer through the service).
+        max_adjustment_m: The service's limit (m) on an adjusted pose's distance from its proposal, as
+            read now (the console reads it from ``GET /api/spec``).
     """
 
-    def __init__(self, server: viser.ViserServer, scene: SessionScene, actions: ConsoleActions):
-        from viser import Icon  # imported already: ``server`` is viser's
+    def __init__(
+        self,
+        client: viser.ClientHandle,
+        scene: SessionScene,
+        viewer_id: str,
+        max_adjustment_m: Callable[[], float],
+    ):
+        from viser import Icon  # imported already: ``client`` is viser's
 
-        self.server, self.scene, self.actions = server, scene, actions
+        self.client, self.scene, self.viewer_id = client, scene, viewer_id
+        self._max_adjustment_m = max_adjustment_m
         self._lock = threading.RLock()
         self._targets: dict[str, TargetState] = {}
         self._adjuster: SkinAdjuster | None = None
@@ -111,10 +108,12 @@ class SessionGui:
         self._gizmo: viser.TransformControlsHandle | None = None
         self._quality = RegistrationQuality()
         self._quality_rid: str | None = None
-        gui = server.gui
+        gui = client.gui
         gui.configure_theme(control_width="small", show_share_button=False, brand_color=(36, 99, 160))
         gui.main_panel.dock_right()  # beside the scene, not over it
+        gui.main_panel.set_width(PANEL_WIDTH)
         self.header = gui.add_html(self._header_html("", False))
+        self.link = gui.add_html(self._link_html())
         self.quality_banner = gui.add_html("", visible=False)
         self.status = gui.add_markdown("Waiting for the service…")
         self.progress = gui.add_progress_bar(0.0, visible=False, animated=True, color="blue")
@@ -122,19 +121,9 @@ class SessionGui:
         with gui.add_folder("Target"):
             self.plane = gui.add_dropdown("Plane", ("—",), initial_value="—", disabled=True)
             self.details = gui.add_markdown("")
-            self.override_reason = gui.add_text(
-                "Override reason",
-                "",
-                visible=False,
-                hint="this registration is low-confidence: say why you approve anyway (recorded in the audit log)",
+            self.focus_btn = gui.add_button(
+                "Look at target", icon=Icon.FOCUS_2, disabled=True, hint="view its imaging sector from the side"
             )
-            self.approve_btn = gui.add_button(
-                "Approve", color="green", icon=Icon.CHECK, disabled=True, hint="send this pose to the headset"
-            )
-            self.reject_btn = gui.add_button(
-                "Reject", color="red", icon=Icon.X, disabled=True, hint="do not show this target to the operator"
-            )
-            self.focus_btn = gui.add_button("Look at target", icon=Icon.FOCUS_2, disabled=True)
         with gui.add_folder("All planes", expand_by_default=False):
             self.table = gui.add_html("<em>No registration yet.</em>")
         with gui.add_folder("Fine adjustment", expand_by_default=False):
@@ -145,20 +134,17 @@ class SessionGui:
                 hint="drag the gizmo to slide on the skin; its ring turns about the normal",
             )
             self.adjust_info = gui.add_markdown("Select a target, then tick *Adjust on the skin*.")
-            self.approve_adjusted_btn = gui.add_button(
-                "Approve adjusted pose", color="green", icon=Icon.CHECK, disabled=True
-            )
             self.reset_adjust_btn = gui.add_button("Reset to proposal", icon=Icon.ARROW_BACK_UP, disabled=True)
         with gui.add_folder("Registration", expand_by_default=False):
             self.registration_info = gui.add_markdown("—")
-            self.rerun_btn = gui.add_button("Re-run registration", icon=Icon.REFRESH, disabled=True)
         with gui.add_folder("Layers", expand_by_default=False):
-            self.layer_boxes = {}
+            self.layer_boxes: dict[str, viser.GuiCheckboxHandle] = {}
             for layer in LAYERS:
                 box = gui.add_checkbox(LAYER_LABELS.get(layer, layer), scene.layer_visible(layer))
 
                 def toggle(_e: object, layer: str = layer, box: viser.GuiCheckboxHandle = box) -> None:
-                    scene.set_layer_visible(layer, box.value)
+                    if box.value != scene.layer_visible(layer):  # the viewer's choice, not sync_layers' echo
+                        scene.set_layer_visible(layer, box.value)
 
                 box.on_update(toggle)
                 self.layer_boxes[layer] = box
@@ -168,16 +154,50 @@ class SessionGui:
             )
 
         self.plane.on_update(lambda _e: self._on_select(self.plane.value))
-        self.approve_btn.on_click(lambda e: self._act(e, lambda p: self.actions.approve(p, None, self._override())))
-        self.reject_btn.on_click(lambda e: self._act(e, self.actions.reject))
-        self.focus_btn.on_click(self._on_focus)
+        self.focus_btn.on_click(lambda _e: self.frame_selected())
         self.adjust.on_update(lambda _e: self._on_adjust_toggle())
-        self.approve_adjusted_btn.on_click(self._on_approve_adjusted)
         self.reset_adjust_btn.on_click(lambda _e: self._reset_adjustment())
-        self.rerun_btn.on_click(lambda e: self._act(e, lambda _p: self.actions.rerun_registration(), need_plane=False))
         scene.on_target_click(self.select)
 
-    # ------------------------------------------------------------------ updates from the owner
+    # ------------------------------------------------------------------ the page's link
+
+    def _link_html(self) -> str:
+        """The tag the page reads: this viewer's id, its selection and its adjusted pose (JSON)."""
+        attrs = {VIEWER_TAG: self.viewer_id, "data-pipg-selected": self.scene.selected or ""}
+        draft = self.adjustment_draft()
+        if draft is not None:
+            attrs["data-pipg-adjusted"] = json.dumps(draft, separators=(",", ":"))
+        text = "Select a target here or on the page: both follow. Approve and reject on the page."
+        joined = " ".join(f'{k}="{html.escape(v, quote=True)}"' for k, v in attrs.items())
+        return f'<div {joined} style="color:#555;font-size:0.8em;margin:2px 0 4px">{text}</div>'
+
+    def _publish(self) -> None:
+        content = self._link_html()
+        if self.link.content != content:
+            self.link.content = content
+
+    def adjustment_draft(self) -> dict | None:
+        """This viewer's adjusted pose, as the page gets it: None unless the gizmo moved the probe.
+
+        Keys: ``plane``, ``T_world_probe`` (4×4 nested lists, P to W, metres), ``distance_m`` and
+        ``angle_deg`` from the proposal, ``within_limit`` and ``limit_m`` (the service's limit).
+        """
+        with self._lock:
+            if self._adjuster is None or self._adjusted is None or self.scene.selected is None:
+                return None
+            d = displacement(self._adjuster.proposal, self._adjusted, self._max_adjustment_m())
+            if d.distance <= 1e-4 and d.angle <= 1e-3:
+                return None
+            return {
+                "plane": self.scene.selected,
+                "T_world_probe": np.round(self._adjusted, 9).tolist(),
+                "distance_m": round(float(d.distance), 5),
+                "angle_deg": round(float(np.degrees(d.angle)), 2),
+                "within_limit": bool(d.within_limit),
+                "limit_m": float(d.limit_m),
+            }
+
+    # ------------------------------------------------------------------ updates from the console
 
     @staticmethod
     def _header_html(session_id: str, simulation: bool) -> str:
@@ -194,10 +214,19 @@ class SessionGui:
         )
         return f'{sim}<div style="font-weight:700;font-size:1.1em">PIPG remote expert</div>{sid}'
 
+    def sync_layers(self) -> None:
+        """Tick the layer boxes as the scene shows the layers (its defaults change with a registration)."""
+        with self._lock:
+            for layer, box in self.layer_boxes.items():
+                if box.value != self.scene.layer_visible(layer):
+                    box.value = self.scene.layer_visible(layer)  # type: ignore[misc]
+
     def set_status(self, status: SessionStatus, job: JobStatus | None = None) -> None:
         """Show the session's state: headset link, videos, the latest registration job."""
         with self._lock:
-            self.header.content = self._header_html(status.session_id, status.simulation)
+            header = self._header_html(status.session_id, status.simulation)
+            if self.header.content != header:
+                self.header.content = header
             head = (
                 "connected"
                 if status.headset_connected
@@ -225,7 +254,6 @@ class SessionGui:
             self.progress.visible = bool(job is not None and job.active)
             if job is not None:
                 self.progress.value = float(np.clip(100.0 * job.fraction, 0.0, 100.0))  # type: ignore[misc]
-            self.rerun_btn.disabled = not status.capture_ids or bool(job is not None and job.active)
             rid = status.latest_registration
             summary = status.registration_summaries.get(rid, {}) if rid else {}
             if rid and summary:
@@ -252,7 +280,7 @@ class SessionGui:
             f'<div style="font-weight:700">{html.escape(LOW_CONFIDENCE_TITLE)}</div>'
             f'<ul style="margin:4px 0 0 0;padding-left:18px;font-size:0.85em">{items}</ul>'
             '<div style="font-size:0.8em;margin-top:4px">'
-            "Approving a target needs an <b>Override reason</b> (Target).</div>"
+            "Approving a target asks for the reason of the override (on the page).</div>"
             "</div>"
         )
 
@@ -264,9 +292,8 @@ class SessionGui:
     def set_quality(self, registration_id: str | None, quality: RegistrationQuality | None) -> None:
         """Show the quality check of the registration whose targets the panel shows.
 
-        A low-confidence registration gets the red banner, the override field and the
-        "(override)" buttons; every viewer connected now gets a red notification once per
-        registration (later viewers get it on connecting, :meth:`notify_quality`).
+        A low-confidence registration gets the red banner and, once per registration, a red
+        notification to this viewer.
         """
         quality = quality or RegistrationQuality()
         with self._lock:
@@ -277,58 +304,35 @@ class SessionGui:
             low = quality.low_confidence
             self.quality_banner.content = self._quality_html(quality) if low else ""
             self.quality_banner.visible = low
-            self.override_reason.visible = low
-            if new:
-                # A reason answers one registration's warning, not the next one's.
-                self.override_reason.value = ""  # type: ignore[misc]
-            self.approve_btn.label = "Approve (override)" if low else "Approve"
-            self.approve_adjusted_btn.label = "Approve adjusted pose (override)" if low else "Approve adjusted pose"
-            for button in (self.approve_btn, self.approve_adjusted_btn):
-                button.color = "orange" if low else "green"  # not the colour of an ordinary approval
         if new and low:
-            for client in self.server.get_clients().values():
-                self.notify_quality(client)
+            self.notify_quality()
 
-    def notify_quality(self, client: viser.ClientHandle) -> None:
-        """Tell one viewer that the shown registration is low-confidence (nothing if it is not)."""
+    def notify_quality(self) -> None:
+        """Tell this viewer that the shown registration is low-confidence (nothing if it is not)."""
         q = self._quality
         if q.low_confidence:
-            client.add_notification(
+            self.client.add_notification(
                 LOW_CONFIDENCE_TITLE, "; ".join(q.reasons), color="red", with_close_button=True, auto_close_seconds=None
             )
 
-    def _override(self) -> str | None:
-        """The override reason an approval must send now: None for a registration whose check passed.
-
-        Raises:
-            ConsoleError: the registration is low-confidence and no reason was typed.
-        """
-        if not self._quality.low_confidence:
-            return None
-        reason = str(self.override_reason.value or "").strip()
-        if not reason:
-            raise ConsoleError(
-                "this registration is low-confidence (" + "; ".join(self._quality.reasons) + "): check the "
-                "targets, then type why you approve anyway in 'Override reason' (it is recorded in the "
-                "audit log), or re-run the registration"
-            )
-        return reason
-
     def set_targets(self, targets: Sequence[TargetState]) -> None:
-        """Show the plane list and enable the buttons for the selected plane."""
+        """Show the plane list and the selected plane's details."""
         with self._lock:
             self._targets = {t.plane: t for t in targets}
             planes = [t.plane for t in targets]
             self.table.content = self._table_html(targets) if targets else "<em>No registration yet.</em>"
             if planes:
                 if tuple(self.plane.options) != tuple(planes):
-                    current = self.plane.value if self.plane.value in planes else planes[0]
-                    self.plane.options = planes
-                    self.plane.value = current  # type: ignore[misc]
+                    selected = self.scene.selected if self.scene.selected in planes else None
+                    self.plane.options = ["—", *planes]
+                    self.plane.value = selected or "—"  # type: ignore[misc]
                 self.plane.disabled = False
             else:
                 self.plane.options = ("—",)
                 self.plane.disabled = True
+            if self.scene.selected is not None and self.scene.selected not in self._targets:
+                self._stop_adjustment()
+                self.scene.select(None)
             self._refresh_selected()
 
     def _table_html(self, targets: Sequence[TargetState]) -> str:
@@ -348,68 +352,64 @@ class SessionGui:
     # ------------------------------------------------------------------ selection
 
     def select(self, plane: str) -> None:
-        """Select ``plane`` (from the dropdown or a click on its probe)."""
+        """Select ``plane`` and frame it (from the dropdown, a click on its probe, or the page)."""
         with self._lock:
-            if plane in self._targets and self.plane.value != plane:
+            if plane not in self._targets:
+                raise ConsoleError(f"no target {plane!r} in this registration; targets: {', '.join(self._targets)}")
+            if self.plane.value != plane:
                 self.plane.value = plane  # type: ignore[misc]  # fires _on_select
             else:
                 self._on_select(plane)
 
+    def clear_selection(self) -> None:
+        """Select no target (the adjustment, if any, ends)."""
+        with self._lock:
+            if self.plane.value != "—":
+                self.plane.value = "—"  # type: ignore[misc]  # fires _on_select
+            else:
+                self._on_select("—")
+
     def _on_select(self, plane: str) -> None:
         with self._lock:
-            if plane not in self._targets:
+            if plane not in self._targets:  # "—": no target selected
+                if self.scene.selected is not None:
+                    self._stop_adjustment()
+                    self.scene.select(None)
+                    self.table.content = self._table_html(list(self._targets.values()))
+                self._refresh_selected()
                 return
             if self.scene.selected != plane:
                 self.scene.select(plane)
                 if self.adjust.value:
                     self._start_adjustment()
-            self.table.content = self._table_html(list(self._targets.values()))
+                self.table.content = self._table_html(list(self._targets.values()))
             self._refresh_selected()
+            self.frame_selected()
 
-    def _refresh_selected(self) -> None:
-        plane = self.plane.value
-        t = self._targets.get(plane)
-        has = t is not None
-        if has and self.scene.selected != plane:
-            self.scene.select(plane)
-        for b in (self.approve_btn, self.reject_btn, self.focus_btn):
-            b.disabled = not has
-        self.adjust.disabled = not has or self.scene.result is None
-        if t is None:
-            self.details.content = ""
-            return
-        skin = "" if t.on_surface else "  \n⚠ *projection missed the skin: nearest surface point used*"
-        self.details.content = (
-            f"**{plane_title(plane)}** — *{t.state}*{' (adjusted)' if t.adjusted else ''}  \n"
-            f"{html.escape(t.rule)}{skin}"
-        )
-        self.approve_btn.disabled = t.state == "approved" and not t.adjusted
-
-    def _on_focus(self, event: ButtonEvent) -> None:
-        plane = self.plane.value
-        if plane not in self.scene.targets or event.client is None:
+    def frame_selected(self) -> None:
+        """Move this viewer's camera to the selected target's side view (its sector seen face-on)."""
+        plane = self.scene.selected
+        if plane is None or plane not in self.scene.targets:
             return
         pose = self.scene.target_camera_pose(plane)
-        cam = event.client.camera
+        cam = self.client.camera
         cam.position, cam.look_at, cam.up_direction = pose.position, pose.look_at, pose.up
 
-    # ------------------------------------------------------------------ actions
-
-    def _act(self, event: ButtonEvent, fn: Callable[[str], str], need_plane: bool = True) -> None:
-        plane = self.plane.value
-        if need_plane and plane not in self._targets:
-            return
-        try:
-            message = fn(plane)
-        except ConsoleError as e:
-            _notify(event, "Refused", str(e), "red")
-            return
-        except Exception as e:  # a bug or a broken link: say so rather than fail silently
-            log.exception("console action failed")
-            _notify(event, "Error", f"{type(e).__name__}: {e}", "red")
-            return
-        if message:
-            _notify(event, "Done", message, "green")
+    def _refresh_selected(self) -> None:
+        plane = self.scene.selected
+        t = self._targets.get(plane) if plane is not None else None
+        self.focus_btn.disabled = t is None
+        self.adjust.disabled = t is None or self.scene.result is None
+        if t is None:
+            self.details.content = "Select a target here, on its probe, or on the page."
+        else:
+            # Short: the page's card beside the scene gives the rule and the expected view.
+            skin = "" if t.on_surface else "  \n⚠ *projection missed the skin: nearest surface point used*"
+            marker = f"  \n**Marker:** {marker_description(t.plane)}" if t.plane in RULES else ""
+            self.details.content = (
+                f"**{plane_title(t.plane)}** — *{t.state}*{' (adjusted)' if t.adjusted else ''}{marker}{skin}"
+            )
+        self._publish()
 
     # ------------------------------------------------------------------ fine adjustment
 
@@ -421,8 +421,8 @@ class SessionGui:
                 self._stop_adjustment()
 
     def _start_adjustment(self) -> None:
-        plane = self.plane.value
-        t = self._targets.get(plane)
+        plane = self.scene.selected
+        t = self._targets.get(plane) if plane is not None else None
         result = self.scene.result
         if t is None or result is None:
             return
@@ -441,9 +441,9 @@ class SessionGui:
     def _stop_adjustment(self) -> None:
         self.scene.remove_adjustment()
         self._adjuster = self._gizmo = self._adjusted = None
-        self.approve_adjusted_btn.disabled = True
         self.reset_adjust_btn.disabled = True
         self.adjust_info.content = "Select a target, then tick *Adjust on the skin*."
+        self._publish()
 
     def _on_gizmo(self, event: viser.TransformControlsEvent) -> None:
         with self._lock:
@@ -487,17 +487,18 @@ class SessionGui:
     def _show_adjustment(self, probe: np.ndarray) -> None:
         if self._adjuster is None:
             raise ConsoleError("no adjustment in progress: select a target and tick 'Adjust on the skin'")
-        d = displacement(self._adjuster.proposal, probe, self.actions.max_adjustment_m)
+        d = displacement(self._adjuster.proposal, probe, self._max_adjustment_m())
         self._adjusted = probe
         self.scene.show_adjustment(probe, d.within_limit, d.limit_m)
         moved = d.distance > 1e-4 or d.angle > 1e-3
-        self.approve_adjusted_btn.disabled = not (moved and d.within_limit)
-        limit = "" if d.within_limit else f" — **beyond the {100 * d.limit_m:g} cm limit**"
+        limit = "" if d.within_limit else f" — **beyond the {100 * d.limit_m:g} cm limit**: the page cannot approve it"
         self.adjust_info.content = (
-            f"Moved **{100 * d.distance:.1f} cm**, turned **{np.degrees(d.angle):.0f}°** from the proposal{limit}."
+            f"Moved **{100 * d.distance:.1f} cm**, turned **{np.degrees(d.angle):.0f}°** from the proposal{limit}. "
+            "Approve it on the page (*Selected target*)."
             if moved
             else "Drag the gizmo: arrows and square slide on the skin, the ring turns about the normal."
         )
+        self._publish()
 
     def _reset_adjustment(self) -> None:
         with self._lock:
@@ -506,16 +507,3 @@ class SessionGui:
             T = self._adjuster.T_world_skin
             self._gizmo.position, self._gizmo.wxyz = T[:3, 3], matrix_to_wxyz(T[:3, :3])
             self._show_adjustment(self._adjuster.proposal)
-
-    def _on_approve_adjusted(self, event: ButtonEvent) -> None:
-        with self._lock:
-            pose = None if self._adjusted is None else self._adjusted.copy()
-        if pose is None:
-            return
-        self._act(event, lambda p: self.actions.approve(p, pose, self._override()))
-
-
-def _notify(event: ButtonEvent, title: str, body: str, color: str) -> None:
-    client = getattr(event, "client", None)
-    if client is not None:
-        client.add_notification(title, body, auto_close_seconds=6.0 if color == "green" else 12.0, color=color)

@@ -51,15 +51,18 @@ STATE_COLORS: Mapping[str, RGB] = MappingProxyType(
         "rejected": (200, 64, 64),  # red: will not be shown to the operator
     }
 )
-#: Beam line, marker axis, fitted body and anatomy.
-BEAM: RGB = (0, 140, 255)
+#: The adjusted probe while the expert moves it (a colour no target state uses).
+ADJUSTED: RGB = (60, 140, 255)
+#: Marker axis, fitted body and anatomy. A probe's beam takes its state's colour. The bones are dark and
+#: saturated: seen through the light, translucent skin, ivory or tan bone (as anatomy atlases draw it)
+#: all but vanished, so that the clavicles and the spine could not be told apart from the skin.
 MARKER: RGB = (230, 40, 160)
 BODY: RGB = (232, 190, 160)
 PRIOR: RGB = (120, 170, 230)
 CAMERA: RGB = (70, 70, 90)
-BONE: RGB = (196, 160, 100)
-CARTILAGE: RGB = (120, 180, 170)
-SPINE: RGB = (150, 120, 80)
+BONE: RGB = (28, 52, 120)
+CARTILAGE: RGB = (0, 100, 92)
+SPINE: RGB = (92, 34, 120)
 SKIN_LINE: RGB = (90, 90, 200)
 LANDMARK: RGB = (200, 30, 30)
 #: Intercostal and lung-border reference points (with the skin lines).

@@ -19,9 +19,11 @@ Scene tree (node names are stable; tests and the browser read them):
 ``/landmarks/labels/<name>``           the labelled landmarks (:data:`LABELLED_LANDMARKS`)
 ``/targets/<plane>``                   probe frame P at the target (``T_world_probe``), children:
 ``/targets/<plane>/transducer``        the probe body (box behind the face, colour = state)
-``/targets/<plane>/beam``              beam (+z, into the patient); selected: the imaging sector (y-z)
+``/targets/<plane>/beam``              beam (+z, into the patient), in the state's colour
+``/targets/<plane>/sector``            the selected target only: its imaging sector (y-z plane), filled
 ``/targets/<plane>/marker``            orientation-marker axis (+y); ``marker_tip`` its end
-``/targets/<plane>/label``             plane name and state
+``/targets/<plane>/label``             plane name and state, beside a state-coloured ``badge``, joined
+                                       to the probe by a ``leader`` line (the labels of one window apart)
 ``/adjust/gizmo`` / ``/adjust/probe``  fine adjustment: the skin-frame gizmo and the adjusted probe
 =====================================  ==============================================================
 
@@ -42,7 +44,7 @@ from console import palette
 from console.state import TargetState
 from pipeline.anatomy import LINES, ThoracicSkeleton
 from pipeline.capture import Capture
-from pipeline.geometry import matrix_to_wxyz, transform_points
+from pipeline.geometry import invert_transform, matrix_to_wxyz, transform_points
 from pipeline.registration import RegistrationResult
 from pipeline.spec import MAX_ADJUSTMENT_M
 
@@ -54,7 +56,8 @@ NodeT = TypeVar("NodeT", bound="viser.SceneNodeHandle")
 
 #: Toggleable layers: name -> (root node, visible by default).
 LAYERS: Mapping[str, tuple[str, bool]] = {
-    "pointcloud": ("/capture/pointcloud", True),
+    # Off by default: over the chest the part-coloured points hid the ribs (the body is drawn instead).
+    "pointcloud": ("/capture/pointcloud", False),
     "background": ("/capture/background", False),
     "cameras": ("/capture/cameras", True),
     "priors": ("/capture/priors", False),
@@ -97,6 +100,26 @@ BEAM_DEPTH = 0.10
 SECTOR_HALF_ANGLE = np.deg2rad(40.0)
 MARKER_LENGTH = 0.035
 THUMBNAIL_WIDTH = 160
+#: Probes touching the skin within this distance of each other share a window (PLAX and PSAX, SC4C and
+#: SC IVC, neighbouring lung points): their labels are fanned out side by side instead of stacked.
+WINDOW_RADIUS = 0.03
+#: A label's badge sits this far out from the skin (beyond the 6 cm probe) along its window's outward
+#: direction, and the labels of one window this far apart across the patient's long axis.
+LABEL_LIFT = 0.075
+LABEL_SPREAD = 0.06
+BADGE_RADIUS = 0.006
+#: Labels in screen space: viser's 1.0 is about 10 px; target labels must be read at a glance.
+TARGET_LABEL_SCALE = 1.3
+LANDMARK_LABEL_SCALE = 0.85
+#: With a target selected, the others are drawn this much toward white (and their bodies see-through).
+DIM = 0.6
+DIMMED_OPACITY = 0.45
+SECTOR_OPACITY = 0.5
+#: "Look at target": how far the camera stands from the imaging sector, and how far it rises out of the
+#: sector's plane toward the skin's outside (a view exactly in the plane would look through the body).
+TARGET_VIEW_DISTANCE = 0.4
+TARGET_VIEW_LIFT = np.deg2rad(25.0)
+STATE_MARKS: Mapping[str, str] = {"proposed": "?", "approved": "✓", "rejected": "✗"}
 
 
 def line_group(name: str) -> str:
@@ -141,6 +164,99 @@ def probe_segments(sector: bool = False) -> tuple[np.ndarray, np.ndarray]:
         beam += [[o, arc[0]], [o, arc[-1]]] + [[arc[i], arc[i + 1]] for i in range(len(arc) - 1)]
     marker = [[o, [0.0, MARKER_LENGTH, 0.0]]]
     return np.asarray(beam, np.float32), np.asarray(marker, np.float32)
+
+
+def sector_mesh() -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (K,3), faces (K-2,3)) of the imaging sector in P, filled: a fan in the y-z plane."""
+    a = np.linspace(-SECTOR_HALF_ANGLE, SECTOR_HALF_ANGLE, 13)
+    arc = np.stack([np.zeros_like(a), BEAM_DEPTH * np.sin(a), BEAM_DEPTH * np.cos(a)], axis=1)
+    vertices = np.vstack([np.zeros((1, 3)), arc]).astype(np.float32)
+    faces = np.array([[0, i, i + 1] for i in range(1, len(arc))], dtype=np.int32)
+    return vertices, faces
+
+
+def dimmed(color: palette.RGB, amount: float = DIM) -> palette.RGB:
+    """``color`` moved ``amount`` of the way toward white (an unselected target beside a selected one)."""
+    r, g, b = (int(round(c + amount * (255 - c))) for c in color)
+    return (r, g, b)
+
+
+def windows(poses: Mapping[str, np.ndarray], radius: float = WINDOW_RADIUS) -> list[list[str]]:
+    """The targets grouped by window: planes whose probes touch the skin within ``radius`` (single
+    linkage), each group in the order of ``poses``."""
+    planes = list(poses)
+    pos = np.array([np.asarray(poses[p])[:3, 3] for p in planes]).reshape(-1, 3)
+    group = list(range(len(planes)))
+
+    def root(i: int) -> int:
+        while group[i] != i:
+            i = group[i]
+        return i
+
+    for i in range(len(planes)):
+        for j in range(i + 1, len(planes)):
+            if np.linalg.norm(pos[i] - pos[j]) <= radius:
+                group[root(j)] = root(i)
+    out: dict[int, list[str]] = {}
+    for i, p in enumerate(planes):
+        out.setdefault(root(i), []).append(p)
+    return list(out.values())
+
+
+def label_anchors(poses: Mapping[str, np.ndarray], across: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Where each target's label and state badge go, in W: out from the skin beyond the probe, the labels
+    of one window (:func:`windows`) side by side and every two labels at least :data:`LABEL_SPREAD` apart,
+    so that no label lies on a probe or on another label.
+
+    Args:
+        poses: Plane -> (4,4) ``T_world_probe``.
+        across: (3,) the direction to spread a window's labels along (the patient's left, so that they
+            read as a row for an expert facing the chest); None: any direction across the window.
+    """
+    anchors: dict[str, np.ndarray] = {}
+    outward: dict[str, np.ndarray] = {}
+    for group in windows(poses):
+        Ts = [np.asarray(poses[p], dtype=np.float64) for p in group]
+        centre = np.mean([T[:3, 3] for T in Ts], axis=0)
+        out = -np.mean([T[:3, 2] for T in Ts], axis=0)
+        out /= max(np.linalg.norm(out), 1e-9)
+        side = np.asarray(across, dtype=np.float64) if across is not None else np.zeros(3)
+        side = side - (side @ out) * out
+        if np.linalg.norm(side) < 1e-6:  # no direction given, or along the outward one
+            side = np.cross(out, [0.0, 0.0, 1.0] if abs(out[2]) < 0.9 else [1.0, 0.0, 0.0])
+        side /= np.linalg.norm(side)
+        for i, plane in enumerate(group):
+            anchors[plane] = centre + LABEL_LIFT * out + (i - (len(group) - 1) / 2.0) * LABEL_SPREAD * side
+            outward[plane] = out
+    return _spread(anchors, outward)
+
+
+def _spread(anchors: dict[str, np.ndarray], outward: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Labels of neighbouring windows (PLAX's and the upper left lung point's, 6-8 cm apart) can still
+    meet: push every pair closer than :data:`LABEL_SPREAD` apart, each within the plane across its own
+    outward direction, so that it stays at its height over the skin (a few rounds of pairwise repulsion;
+    the layout must not depend on the viewer's camera, which the scene does not know)."""
+    planes = list(anchors)
+    for _ in range(40):
+        moved = False
+        for i, a in enumerate(planes):
+            for b in planes[i + 1 :]:
+                d = anchors[b] - anchors[a]
+                dist = float(np.linalg.norm(d))
+                if dist >= LABEL_SPREAD - 1e-6:
+                    continue
+                u = d / dist if dist > 1e-9 else np.cross(outward[a], [0.0, 0.0, 1.0])
+                push = 0.5 * (LABEL_SPREAD - dist) + 1e-4
+                for plane, sign in ((a, -1.0), (b, 1.0)):
+                    o = outward[plane]
+                    step = u - (u @ o) * o
+                    n = np.linalg.norm(step)
+                    if n > 1e-9:
+                        anchors[plane] = anchors[plane] + sign * push * step / n
+                moved = True
+        if not moved:
+            break
+    return anchors
 
 
 def thumbnail(image: np.ndarray, width: int = THUMBNAIL_WIDTH) -> np.ndarray:
@@ -189,7 +305,9 @@ class SessionScene:
         self._nodes: dict[str, tuple[str, viser.SceneNodeHandle]] = {}
         self._point_idx: np.ndarray | None = None
         self._click_cb: Callable[[str], None] | None = None
+        self._anchors: dict[str, np.ndarray] = {}
         self._layers = {k: v[1] for k, v in LAYERS.items()}
+        self._layers_chosen: set[str] = set()  # layers the viewer has set: the defaults leave them alone
         for root, visible in LAYERS.values():
             self._add(root, "frame", self.scene.add_frame(root, show_axes=False, visible=visible))
 
@@ -254,8 +372,18 @@ class SessionScene:
         with self._lock:
             if layer not in LAYERS:
                 raise KeyError(f"unknown layer {layer!r}; layers: {', '.join(LAYERS)}")
-            self._layers[layer] = bool(visible)
-            self._nodes[LAYERS[layer][0]][1].visible = bool(visible)
+            self._layers_chosen.add(layer)
+            self._show_layer(layer, visible)
+
+    def _show_layer(self, layer: str, visible: bool) -> None:
+        self._layers[layer] = bool(visible)
+        self._nodes[LAYERS[layer][0]][1].visible = bool(visible)
+
+    def _default_points_layer(self) -> None:
+        """Before a registration the points are all there is to see; after it they hide the ribs, so the
+        default turns them off (unless the viewer has chosen)."""
+        if "pointcloud" not in self._layers_chosen:
+            self._show_layer("pointcloud", self.result is None)
 
     def layer_visible(self, layer: str) -> bool:
         return self._layers[layer]
@@ -266,6 +394,7 @@ class SessionScene:
         """Draw the capture: point cloud, camera frustums with their images, priors in W."""
         with self._lock:
             self.capture = capture
+            self._default_points_layer()
             n = len(capture.pointcloud)
             if n > self.max_points:
                 # Deterministic subsample (same points on every redraw, so part colours line up).
@@ -379,6 +508,7 @@ class SessionScene:
         """
         with self._lock:
             self.result = result
+            self._default_points_layer()
             self._draw_points()
             body = result.body
             self._add_see_through_mesh("/body/mesh", body.vertices, body.faces, palette.BODY, 0.3)
@@ -455,7 +585,7 @@ class SessionScene:
                         name,
                         lm.replace("_", " "),
                         position=sk.landmarks[lm],
-                        font_screen_scale=0.7,
+                        font_screen_scale=LANDMARK_LABEL_SCALE,
                         anchor="bottom-left",
                     ),
                 )
@@ -469,32 +599,50 @@ class SessionScene:
             for plane in [p for p in self.targets if p not in wanted]:
                 self._remove_under(f"/targets/{plane}", keep_root=False)
                 del self.targets[plane]
+            changed = set()
             for plane, t in wanted.items():
                 old = self.targets.get(plane)
-                if old is not None and old.state == t.state and np.array_equal(old.pose, t.pose):
-                    self.targets[plane] = t
-                    continue
+                if (
+                    old is None
+                    or old.state != t.state
+                    or old.adjusted != t.adjusted
+                    or not np.array_equal(old.pose, t.pose)
+                ):
+                    changed.add(plane)
                 self.targets[plane] = t
-                self._draw_target(t)
+            # A moved probe can join or leave a window, which moves its neighbours' labels too.
+            anchors = label_anchors({p: t.pose for p, t in self.targets.items()}, self._across())
+            for plane in self.targets:
+                if plane in changed or not np.allclose(anchors[plane], self._anchors.get(plane, np.full(3, np.inf))):
+                    self._anchors[plane] = anchors[plane]
+                    self._draw_target(self.targets[plane])
+            for plane in [p for p in self._anchors if p not in self.targets]:
+                del self._anchors[plane]
+
+    def _across(self) -> np.ndarray | None:
+        """The patient's left (from the fitted thorax), along which a window's labels are spread."""
+        return None if self.result is None else np.asarray(self.result.skeleton.left, dtype=np.float64)
 
     def _draw_target(self, t: TargetState) -> None:
         root = f"/targets/{t.plane}"
         self._remove_under(root, keep_root=False)
+        selected = t.plane == self.selected
+        dim = self.selected is not None and not selected
+        color = palette.state_color(t.state)
+        opacity = 0.55 if t.state == "rejected" else None
+        if dim:
+            color, opacity = dimmed(color), DIMMED_OPACITY
         self._draw_probe(
-            root,
-            t.pose,
-            palette.state_color(t.state),
-            self._label(t),
-            opacity=0.55 if t.state == "rejected" else None,
-            sector=t.plane == self.selected,
+            root, t.pose, color, self._label(t), opacity=opacity, sector=selected, anchor=self._anchors.get(t.plane)
         )
         self._attach_click(t.plane)
 
     def _label(self, t: TargetState) -> str:
-        mark = {"proposed": "?", "approved": "✓", "rejected": "✗"}.get(t.state, "")
+        # Short: the state is the badge's colour and the mark; the state's word and the rule are in the panel.
+        # Longer labels ran into the next window's in an oblique view.
         sel = "▶ " if t.plane == self.selected else ""
-        adj = " (adjusted)" if t.adjusted else ""
-        return f"{sel}{t.plane} {mark}{adj}"
+        adj = " adjusted" if t.adjusted else ""
+        return f"{sel}{t.plane} {STATE_MARKS.get(t.state, '')}{adj}"
 
     def _draw_probe(
         self,
@@ -504,7 +652,11 @@ class SessionScene:
         label: str | None,
         opacity: float | None = None,
         sector: bool = False,
+        anchor: np.ndarray | None = None,
     ) -> None:
+        """One probe at ``T``: its body, beam (and, with ``sector``, the filled imaging sector) in ``color``,
+        the marker, and a label with a state badge at ``anchor`` (W; default just behind the probe),
+        joined to the probe by a leader line."""
         T = np.asarray(T, dtype=np.float64)
         self._add(
             root,
@@ -524,8 +676,26 @@ class SessionScene:
         self._add(f"{root}/transducer", "box", box)
         beam, marker = probe_segments(sector)
         self._add(
-            f"{root}/beam", "lines", self.scene.add_line_segments(f"{root}/beam", beam, palette.BEAM, thickness=0.002)
+            f"{root}/beam",
+            "lines",
+            self.scene.add_line_segments(f"{root}/beam", beam, color, thickness=0.004 if sector else 0.0025),
         )
+        if sector:
+            vertices, faces = sector_mesh()
+            self._add(
+                f"{root}/sector",
+                "mesh",
+                self.scene.add_mesh_simple(
+                    f"{root}/sector",
+                    vertices,
+                    faces,
+                    color=color,
+                    opacity=SECTOR_OPACITY,
+                    side="double",
+                    cast_shadow=False,
+                    receive_shadow=False,
+                ),
+            )
         self._add(
             f"{root}/marker",
             "lines",
@@ -544,26 +714,54 @@ class SessionScene:
                 receive_shadow=False,
             ),
         )
-        if label is not None:
-            self._add(
+        if label is None:
+            return
+        tail = np.array([0.0, 0.0, -PROBE_LENGTH])
+        at = (
+            tail + np.array([0.0, 0.0, -0.02])
+            if anchor is None
+            else transform_points(invert_transform(T), anchor[None])[0]
+        )
+        self._add(
+            f"{root}/leader",
+            "lines",
+            self.scene.add_line_segments(f"{root}/leader", np.array([[tail, at]], np.float32), color, thickness=0.0015),
+        )
+        self._add(
+            f"{root}/badge",
+            "sphere",
+            self.scene.add_icosphere(
+                f"{root}/badge",
+                radius=BADGE_RADIUS,
+                color=color,
+                subdivisions=2,
+                position=at,
+                cast_shadow=False,
+                receive_shadow=False,
+            ),
+        )
+        self._add(
+            f"{root}/label",
+            "label",
+            # Depth-tested: a label behind the body (a lung point on the far side) is hidden with its probe.
+            self.scene.add_label(
                 f"{root}/label",
-                "label",
-                self.scene.add_label(
-                    f"{root}/label",
-                    label,
-                    position=(0.0, 0.0, -PROBE_LENGTH - 0.01),
-                    font_screen_scale=0.8,
-                    anchor="bottom-center",
-                ),
-            )
+                label,
+                position=at,
+                font_screen_scale=TARGET_LABEL_SCALE,
+                anchor="bottom-center",
+                depth_test=True,
+            ),
+        )
 
     def select(self, plane: str | None) -> None:
-        """Mark ``plane`` as selected (▶ in its label, its imaging sector drawn); None clears it."""
+        """Select ``plane`` (▶ in its label, its imaging sector drawn, the other targets dimmed); None
+        clears the selection."""
         with self._lock:
             previous, self.selected = self.selected, plane
-            for p in (previous, plane):
-                if p is not None and p in self.targets:
-                    self._draw_target(self.targets[p])
+            if previous != plane:
+                for t in self.targets.values():
+                    self._draw_target(t)
 
     def on_target_click(self, callback: Callable[[str], None]) -> None:
         """Call ``callback(plane)`` when a probe body is clicked in the scene (re-attached on redraw)."""
@@ -589,7 +787,7 @@ class SessionScene:
         with self._lock:
             self._remove_under("/adjust/probe", keep_root=False)
             if T_world_probe is not None:
-                color = (60, 140, 255) if within_limit else palette.STATE_COLORS["rejected"]
+                color = palette.ADJUSTED if within_limit else palette.STATE_COLORS["rejected"]
                 label = "adjusted" if within_limit else f"too far (> {100 * limit_m:g} cm)"
                 self._draw_probe("/adjust/probe", T_world_probe, color, label, opacity=0.85)
 
@@ -615,31 +813,47 @@ class SessionScene:
     # ------------------------------------------------------------------ camera
 
     def camera_pose(self) -> CameraPose | None:
-        """A good first view: in front of the chest and to the patient's right, about 0.7 m away."""
+        """The first view of what this scene shows (:func:`first_view`)."""
         with self._lock:
-            if self.result is not None:
-                sk = self.result.skeleton
-                # In the thorax's own axes (supine, lateral alike), the long axis taken horizontal.
-                head = _horizontal(sk.cranial)
-                front = _perpendicular(sk.anterior, head)
-                right = _perpendicular(-sk.left, head)
-                c = sk.landmarks["thorax_centre"] - 0.04 * head
-                eye = c + 0.5 * front + 0.42 * right - 0.1 * head
-                return CameraPose(eye, c, np.array([0.0, 0.0, 1.0]))
-            if self.capture is not None and len(self.capture.pointcloud):
-                pts = np.asarray(self.capture.pointcloud.points, np.float64)
-                c = np.median(pts, axis=0)
-                return CameraPose(c + np.array([0.0, -1.0, 1.0]), c, np.array([0.0, 0.0, 1.0]))
-            return None
+            return first_view(self.capture, self.result)
 
     def target_camera_pose(self, plane: str) -> CameraPose:
-        """A close view of one target: 35 cm back along its beam, a little toward the feet."""
+        """A close view of one target from the side of its imaging plane, so that its sector is seen
+        face-on (as the ultrasound image will show it), from outside the patient: 40 cm from the
+        sector's middle, raised 25° out of the plane toward the skin's outside."""
         with self._lock:
             T = self.targets[plane].pose
-            c = T[:3, 3]
-            back = -T[:3, 2]
-            eye = c + 0.35 * back - 0.12 * T[:3, 1]
-            return CameraPose(eye, c, np.array([0.0, 0.0, 1.0]))
+            beam, across = T[:3, 2], T[:3, 0]
+            c = T[:3, 3] + 0.5 * BEAM_DEPTH * beam
+            # Of the plane's two sides, the one away from the body's centre (the other looks through it).
+            centre = self.result.body.vertices.mean(axis=0) if self.result is not None else c + beam
+            side = across if across @ (c - centre) >= 0 else -across
+            view = np.cos(TARGET_VIEW_LIFT) * side - np.sin(TARGET_VIEW_LIFT) * beam
+            eye = c + TARGET_VIEW_DISTANCE * view
+            up = np.array([0.0, 0.0, 1.0])
+            if abs(view @ up) > 0.95:  # looking straight down: keep the probe at the top of the picture
+                up = -beam - (-beam @ view) * view
+                up /= max(np.linalg.norm(up), 1e-9)
+            return CameraPose(eye, c, up)
+
+
+def first_view(capture: Capture | None, result: RegistrationResult | None) -> CameraPose | None:
+    """A good first view: in front of the chest and to the patient's right, about 0.7 m away; before a
+    registration, the capture's points from above and in front; None with neither."""
+    if result is not None:
+        sk = result.skeleton
+        # In the thorax's own axes (supine, lateral alike), the long axis taken horizontal.
+        head = _horizontal(sk.cranial)
+        front = _perpendicular(sk.anterior, head)
+        right = _perpendicular(-sk.left, head)
+        c = sk.landmarks["thorax_centre"] - 0.04 * head
+        eye = c + 0.5 * front + 0.42 * right - 0.1 * head
+        return CameraPose(eye, c, np.array([0.0, 0.0, 1.0]))
+    if capture is not None and len(capture.pointcloud):
+        pts = np.asarray(capture.pointcloud.points, np.float64)
+        c = np.median(pts, axis=0)
+        return CameraPose(c + np.array([0.0, -1.0, 1.0]), c, np.array([0.0, 0.0, 1.0]))
+    return None
 
 
 def _horizontal(v: np.ndarray) -> np.ndarray:

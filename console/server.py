@@ -1,14 +1,20 @@
-"""One session's console: a viser server kept in step with the backend.
+"""One session's console: a viser server kept in step with the backend, one view per browser tab.
 
 :class:`ConsoleServer` starts a viser server (on loopback only: viser checks no
 credential, so the service proxies it behind the expert's, see :mod:`backend.scenes`;
-the expert page embeds it through that proxy), builds the :class:`~console.scene.SessionScene` and the
-:class:`~console.gui.SessionGui`, and runs a poller thread that asks the backend
-(:class:`~console.client.BackendClient`) for the session, its captures,
-registrations and target decisions, and follows a running registration job's
-event stream for the progress bar. The expert's clicks become backend calls
-(approve, reject, re-run); the backend stays the only source of truth, so the
-scene, the GUI and the web page agree after the next poll (about a second).
+the expert page embeds it through that proxy) and runs a poller thread that asks the
+backend (:class:`~console.client.BackendClient`) for the session, its captures,
+registrations and target decisions, and follows a running registration job's event
+stream for the progress bar. Each browser tab that connects is a
+:class:`~console.viewer.Viewer` with its own scene and panel; the console hands each the
+session's state when it connects and every change after.
+
+The console decides nothing: the page beside the scene approves, rejects and re-runs
+(through the service). The page's selection reaches a viewer as a *scene request*, which
+the console follows from the service's ``GET .../scene/requests`` stream; the viewer's
+selection and adjusted pose reach the page through the viewer's panel (docs/console.md).
+The backend stays the only source of truth, so the scene, the panel and the page agree
+after the next poll (about a second).
 """
 
 from __future__ import annotations
@@ -20,25 +26,28 @@ import shutil
 import tempfile
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 from console.client import BackendClient, BackendError
-from console.gui import SessionGui
-from console.scene import CameraPose, SessionScene
-from console.state import ConsoleError, JobStatus, SessionStatus
+from console.scene import CameraPose, first_view
+from console.state import ConsoleError, JobStatus, RegistrationQuality, SessionStatus, TargetState
+from console.viewer import Viewer
 from pipeline.capture import Capture, load_capture
 from pipeline.netaddr import is_loopback
-from pipeline.registration import load_result
+from pipeline.registration import RegistrationResult, load_result
 from pipeline.spec import MAX_ADJUSTMENT_M
 
 if TYPE_CHECKING:  # imported when the console starts (start()), not with this module
     import viser
 
 log = logging.getLogger(__name__)
+
+# A tab that closes while a refresh draws into it: viser warns that the updates will never be delivered,
+# which is true and harmless (its viewer is dropped as soon as viser reports the disconnect).
+warnings.filterwarnings("ignore", message="Queued a .* on a closed connection", category=UserWarning)
 
 CaptureLoader = Callable[[str], Capture]
 
@@ -62,11 +71,14 @@ class ConsoleServer:
         ValueError: ``host`` is not a loopback address.
 
     Attributes:
-        scene: The session's scene.
-        gui: Its control panel (None until :meth:`start`).
+        viewers: The connected viewers (browser tabs), by viser client id.
+        capture: The capture shown, if any.
+        result: The registration shown, if any.
+        targets: Its targets' states, as the service last said.
         status: The last session status read.
         registration_id: The registration shown.
-        errors: The last poll's error, if any (also shown in the panel).
+        quality: Its quality check.
+        error: The last poll's error, if any (also shown in the panels).
         max_adjustment_m: The service's limit (m) on an adjusted pose's distance from its proposal,
             read from ``GET /api/spec`` at the first poll (until then the default of its setting).
     """
@@ -91,10 +103,13 @@ class ConsoleServer:
         self.poll_interval = poll_interval
         self.capture_loader = capture_loader
         self.viser: viser.ViserServer | None = None
-        self.scene: SessionScene | None = None
-        self.gui: SessionGui | None = None
+        self.viewers: dict[int, Viewer] = {}
+        self.capture: Capture | None = None
+        self.result: RegistrationResult | None = None
+        self.targets: list[TargetState] = []
         self.status: SessionStatus | None = None
         self.registration_id: str | None = None
+        self.quality: RegistrationQuality | None = None
         self.capture_id: str | None = None
         self.error: str | None = None
         self.max_adjustment_m = MAX_ADJUSTMENT_M
@@ -104,10 +119,11 @@ class ConsoleServer:
         self._stop = threading.Event()
         self._poller: threading.Thread | None = None
         self._follower: threading.Thread | None = None
+        self._requests: threading.Thread | None = None
         self._followed_job: str | None = None
         self._live_job: JobStatus | None = None
         self._capture_download_missing = False
-        self._camera_set = False
+        self._first_view: CameraPose | None = None
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -116,17 +132,18 @@ class ConsoleServer:
 
         with _quiet():  # viser prints a banner whatever `verbose` says; the console prints its own URL
             self.viser = viser.ViserServer(host=self.host, port=self._port, label="PIPG", verbose=False)
-        self.scene = SessionScene(self.viser.scene)
-        self.gui = SessionGui(self.viser, self.scene, self)
         self.viser.on_client_connect(self._on_client)
+        self.viser.on_client_disconnect(self._on_client_gone)
         self.refresh_safely()
         self._poller = threading.Thread(target=self._poll, name="pipg-console-poll", daemon=True)
         self._poller.start()
+        self._requests = threading.Thread(target=self._follow_requests, name="pipg-console-requests", daemon=True)
+        self._requests.start()
         return self
 
     def stop(self) -> None:
         self._stop.set()
-        for t in (self._poller, self._follower):
+        for t in (self._poller, self._follower, self._requests):
             if t is not None and t.is_alive():
                 t.join(timeout=5)
         if self.viser is not None:
@@ -157,27 +174,36 @@ class ConsoleServer:
             self.refresh_safely()
 
     def refresh_safely(self) -> None:
-        """:meth:`refresh`, reporting failures in the panel instead of raising."""
+        """:meth:`refresh`, reporting failures in the panels instead of raising."""
         try:
             self.refresh()
             self.error = None
         except ConsoleError as e:
             self.error = str(e)
             log.warning("console: %s", e)
-            if self.gui is not None:
-                self.gui.status.content = f"**Service problem:** {e}"
+            for v in self._viewers():
+                v.gui.status.content = f"**Service problem:** {e}"
         except Exception as e:  # keep polling whatever happens; log it for a bug report
             self.error = f"{type(e).__name__}: {e}"
             log.exception("console refresh failed")
 
-    def refresh(self) -> None:
-        """One round: session status, new capture or registration, target decisions."""
+    def _viewers(self) -> list[Viewer]:
         with self._lock:
-            if self.scene is None or self.gui is None:
-                raise ConsoleError("the console has no scene to refresh: start it first")
+            return list(self.viewers.values())
+
+    def viewer(self, viewer_id: str) -> Viewer | None:
+        """The connected viewer with this id (the one its panel publishes), if any."""
+        with self._lock:
+            return next((v for v in self.viewers.values() if v.id == viewer_id), None)
+
+    def refresh(self) -> None:
+        """One round: session status, new capture or registration, target decisions; every viewer shown them."""
+        with self._lock:
+            if self.viser is None:
+                raise ConsoleError("the console has no viser server to refresh: start it first")
             if not self._spec_read:
                 # Why from the service: the limit is its setting, so a panel that checked the default would
-                # offer approvals the service refuses (or refuse some it accepts).
+                # offer adjustments the service refuses (or refuse some it accepts).
                 self.max_adjustment_m = float(self.client.spec()["max_adjustment_m"])
                 self._spec_read = True
             status = self.client.session()
@@ -191,26 +217,40 @@ class ConsoleServer:
             if cid and cid != self.capture_id:
                 capture = self._load_capture(cid)
                 if capture is not None:
-                    self.scene.show_capture(capture)
-                    self.capture_id = cid
-                    if not self._camera_set and rid is None:
-                        self._set_camera(self.scene.camera_pose(), initial_only=True)
+                    self.capture, self.capture_id = capture, cid
+                    for v in self.viewers.values():
+                        v.show_capture(capture)
+                    if self.result is None:
+                        self._set_first_view(first_view(capture, None), move_viewers=False)
             if rid and rid != self.registration_id:
                 t = time.perf_counter()
                 result = load_result(self.client.download_result(rid, self._cache / f"registration-{rid}"))
-                self.scene.show_registration(result)
-                self.registration_id = rid
+                self.result, self.registration_id, self.targets = result, rid, []
+                for v in self.viewers.values():
+                    v.show_registration(result)
                 log.info("console: showing registration %s (%.2f s to fetch and draw)", rid, time.perf_counter() - t)
-                self._set_camera(self.scene.camera_pose(), initial_only=self._camera_set)
-                self._camera_set = True
+                self._set_first_view(first_view(self.capture, result), move_viewers=True)
             if self.registration_id is not None:
-                # Before the targets: the approve buttons follow the verdict of the registration they act on.
-                self.gui.set_quality(self.registration_id, status.registration_qualities.get(self.registration_id))
+                self.quality = status.registration_qualities.get(self.registration_id)
                 reg, targets = self.client.targets(self.registration_id)
                 if reg == self.registration_id:
-                    self.scene.set_targets(targets)
-                    self.gui.set_targets(targets)
-            self.gui.set_status(status, job)
+                    self.targets = list(targets)
+                    for v in self.viewers.values():
+                        v.show_targets(self.registration_id, self.quality, self.targets)
+            for v in self.viewers.values():
+                v.show_status(status, job)
+
+    def _set_first_view(self, pose: CameraPose | None, move_viewers: bool) -> None:
+        """The camera a viewer starts with; ``move_viewers`` moves the connected ones there too (a new
+        registration: the patient may have moved)."""
+        if pose is None or self.viser is None:
+            return
+        self._first_view = pose
+        cam = self.viser.initial_camera
+        cam.position, cam.look_at, cam.up = pose.position, pose.look_at, pose.up
+        if move_viewers:
+            for v in self.viewers.values():
+                v.look(pose)
 
     def _load_capture(self, capture_id: str) -> Capture | None:
         if self.capture_loader is not None:
@@ -229,29 +269,56 @@ class ConsoleServer:
             raise
         return load_capture(path)
 
-    def _set_camera(self, pose: CameraPose | None, initial_only: bool) -> None:
-        if pose is None or self.viser is None:
-            return
-        cam = self.viser.initial_camera
-        cam.position, cam.look_at, cam.up = pose.position, pose.look_at, pose.up
-        if not initial_only:
-            for client in self.viser.get_clients().values():
-                client.camera.position, client.camera.look_at, client.camera.up_direction = (
-                    pose.position,
-                    pose.look_at,
-                    pose.up,
-                )
+    # ------------------------------------------------------------------ viewers
 
     def _on_client(self, client: viser.ClientHandle) -> None:
-        pose = self.scene.camera_pose() if self.scene is not None else None
-        if pose is not None:
-            client.camera.position, client.camera.look_at, client.camera.up_direction = (
-                pose.position,
-                pose.look_at,
-                pose.up,
-            )
-        if self.gui is not None:
-            self.gui.notify_quality(client)
+        """A browser tab connected: its own scene and panel, shown everything the session holds now."""
+        with self._lock:
+            viewer = Viewer(client, lambda: self.max_adjustment_m)
+            if self.capture is not None:
+                viewer.show_capture(self.capture)
+            if self.result is not None:
+                viewer.show_registration(self.result)
+                viewer.show_targets(self.registration_id, self.quality, self.targets)
+            if self.status is not None:
+                viewer.show_status(self.status, self._live_job or self.status.latest_job)
+            viewer.look(self._first_view)
+            self.viewers[client.client_id] = viewer
+        log.info("console: viewer %s connected (%d viewing)", viewer.id, len(self.viewers))
+
+    def _on_client_gone(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            self.viewers.pop(client.client_id, None)
+
+    def _follow_requests(self) -> None:
+        """Follow the page's scene requests (a selection for one viewer) until the console stops.
+
+        The stream breaks when the service restarts or the link drops: it is opened again a second later.
+        """
+        while not self._stop.is_set():
+            try:
+                for request in self.client.scene_requests(stop=self._stop):
+                    self.apply_request(request.viewer, request.plane)
+            except ConsoleError as e:
+                log.info("console: scene requests: %s (again in 1 s)", e)
+            self._stop.wait(1.0)
+
+    def apply_request(self, viewer_id: str, plane: str | None) -> bool:
+        """Select ``plane`` (None: nothing) for one viewer and frame it, as the page asked.
+
+        Returns:
+            Whether that viewer is connected here and has that target.
+        """
+        viewer = self.viewer(viewer_id)
+        if viewer is None:
+            log.info("console: a selection for viewer %s, which is not connected", viewer_id)
+            return False
+        try:
+            viewer.gui.select(plane) if plane is not None else viewer.gui.clear_selection()
+        except ConsoleError as e:  # a plane of another registration (the page was a poll behind)
+            log.info("console: viewer %s: %s", viewer_id, e)
+            return False
+        return True
 
     def _follow(self, job_id: str) -> None:
         """Follow a job's event stream in a thread (progress faster than polling)."""
@@ -265,8 +332,9 @@ class ConsoleServer:
                     self._live_job = job
                     if self._stop.is_set():
                         return
-                    if self.gui is not None and self.status is not None:
-                        self.gui.set_status(self.status, job)
+                    if self.status is not None:
+                        for v in self._viewers():
+                            v.show_status(self.status, job)
                     if not job.active:
                         break
             except ConsoleError as e:
@@ -275,42 +343,6 @@ class ConsoleServer:
 
         self._follower = threading.Thread(target=run, name="pipg-console-job", daemon=True)
         self._follower.start()
-
-    # ------------------------------------------------------------------ actions (ConsoleActions)
-
-    def approve(self, plane: str, T_world_probe: np.ndarray | None = None, override_reason: str | None = None) -> str:
-        """Approve ``plane`` of the shown registration; ``override_reason`` overrides its failed quality check.
-
-        Raises:
-            BackendError: the service's refusal (409: low-confidence and no override; 422...).
-        """
-        out = self.client.approve(
-            plane, T_world_probe, registration_id=self.registration_id, override_reason=override_reason
-        )
-        self.refresh_safely()
-        what = "adjusted pose" if T_world_probe is not None else "proposed pose"
-        if not out.get("created", True):
-            return f"{plane}: this pose was already approved"
-        sent = "sent to the headset" if out.get("sent") else "the headset gets it when it connects"
-        overridden = " (override recorded in the audit log)" if (out.get("approval") or {}).get("override") else ""
-        return f"{plane}: {what} approved{overridden}, {sent}"
-
-    def reject(self, plane: str) -> str:
-        out = self.client.reject(plane, registration_id=self.registration_id)
-        self.refresh_safely()
-        if not out.get("changed", True):
-            return f"{plane}: already rejected"
-        return f"{plane}: rejected" + (" (withdrawn from the headset)" if out.get("withdrawn") else "")
-
-    def rerun_registration(self) -> str:
-        capture = (
-            self.status.registration_captures.get(self.registration_id)
-            if self.status and self.registration_id
-            else None
-        )
-        job = self.client.start_registration(capture)
-        self.refresh_safely()
-        return f"registration queued (job {job.job_id[:8]})"
 
 
 @contextlib.contextmanager

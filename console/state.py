@@ -283,3 +283,28 @@ class AuditEntry:
             actor_name=str(d.get("actor_name") or d.get("actor", "")),  # a service from before named tokens: the role
             client=d.get("client"),
         )
+
+
+@dataclass(frozen=True)
+class ViewerRequest:
+    """The expert page's request for its viewer of the 3D scene (``GET .../scene/requests``).
+
+    Attributes:
+        seq: The service's number for it.
+        viewer: The viewer's id (as its panel publishes it).
+        plane: The target to select and frame; None clears the selection.
+    """
+
+    seq: int
+    viewer: str
+    plane: str | None
+
+    @staticmethod
+    def from_json(d: Mapping[str, Any]) -> ViewerRequest:
+        try:
+            plane = d["plane"]
+            if plane is not None and not isinstance(plane, str):
+                raise TypeError("plane")
+            return ViewerRequest(int(d["seq"]), str(d["viewer"]), plane)
+        except (KeyError, TypeError, ValueError) as e:
+            raise ConsoleError(f"malformed scene request from the service: {d!r} ({e})") from None

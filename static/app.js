@@ -11,12 +11,12 @@
 // this page agree after the next poll.
 "use strict";
 
-// Plane -> title, from the service's GET /api/spec (pipeline.spec.PLANE_TITLES): read before the
-// first target list is drawn, so that the page holds no copy of its own.
-const planeTitles = {};
+// Plane -> {title, marker, expected_view}, from the service's GET /api/spec: read before the first target
+// list is drawn, so that the page holds no copy of its own.
+const planeSpecs = {};
 const ROLES = ["fpv", "ultrasound"];
-// The service's limit on an override reason (backend.quality.MAX_OVERRIDE_REASON).
-const MAX_OVERRIDE_REASON = 500;
+// The service's limit on an override or rejection reason (backend.quality.MAX_OVERRIDE_REASON).
+const MAX_REASON = 500;
 const POLL_MS = 1000;
 const AUDIT_POLL_MS = 2000;
 
@@ -48,6 +48,9 @@ const state = {
   connecting: false,
   video: { fpv: { frames: 0, fps: 0 }, ultrasound: { frames: 0, fps: 0 } },
   busy: new Set(),
+  selected: null, // the plane this viewer selected (here or in the 3D scene)
+  viewer: null, // the embedded scene's viewer: {id, selected, adjusted} as its panel publishes them
+  online: true, // the service answered the last poll: actions are disabled while it does not
   sceneStale: false, // the service was unreachable: embed the scene again with a fresh ticket
 };
 // Read by the browser test (tests/console/browser_flow.py).
@@ -119,6 +122,9 @@ function renderSession(s) {
   pill.textContent = h.connected ? `headset: connected${h.client ? " (" + h.client + ")" : ""}`
     : lost ? "headset: connection lost — approvals are queued" : "headset: not connected";
   pill.className = "pill " + (h.connected ? "pill-on" : lost ? "pill-lost" : "pill-off");
+  state.headsetConnected = !!h.connected;
+  $("banner-headset").hidden = !lost;
+  $("banner-headset-since").textContent = lost && h.lost_at ? `at ${clock(h.lost_at)}` : "";
   const captures = s.captures || [];
   $("sim-banner").hidden = !(captures.length && captures[captures.length - 1].simulation);
 
@@ -158,29 +164,82 @@ function renderSession(s) {
     if (q) parts.push(!q.ok ? "quality check FAILED" : q.assessed ? "quality check passed" : "quality not assessed");
     $("registration-summary").textContent = parts.join(" · ");
   }
+  renderNewerCapture(s, job);
   if (h.connected && !state.pc && !state.connecting) connectVideo();
+}
+
+const clock = (t) => new Date(t * 1000).toLocaleTimeString([], { hour12: false });
+
+// After the headset restarts and uploads again, the targets shown are the previous capture's: say so,
+// and offer to register the new one (unless a registration is already under way).
+function renderNewerCapture(s, job) {
+  const captures = s.captures || [];
+  const latest = captures[captures.length - 1];
+  const registered = new Set((s.registrations || []).map((r) => r.capture_id));
+  const running = job && (job.state === "queued" || job.state === "running");
+  const waiting = !!(latest && (s.registrations || []).length && !registered.has(latest.id) && !running);
+  state.newerCapture = waiting ? latest.id : null;
+  $("banner-newer").hidden = !waiting;
+  if (waiting) $("banner-newer-detail").textContent = `the headset uploaded capture ${latest.id.slice(0, 8)} at ${clock(latest.created_at)}.`;
+  $("register-newer").disabled = !state.online;
+}
+
+$("register-newer").addEventListener("click", async () => {
+  const capture = state.newerCapture;
+  if (!capture) return;
+  $("register-newer").disabled = true;
+  try {
+    const job = await api(`${sessionPath()}/registrations`, { method: "POST", body: JSON.stringify({ capture_id: capture }) });
+    toast(`Registering the new capture (job ${job.job_id.slice(0, 8)})`);
+  } catch (e) {
+    toast(`Registration refused (${e.message})`, true);
+  }
+  pollSession();
+});
+
+// Whether the service answers: while it does not, every action is disabled and a banner says why.
+function setOnline(online, detail = "") {
+  if (state.online === online && !detail) return;
+  state.online = online;
+  $("banner-offline").hidden = online;
+  if (detail) $("banner-offline-detail").textContent = detail;
+  $("rerun").disabled = !online || $("rerun").disabled;
+  $("register-newer").disabled = !online;
+  renderTargetCard();
+  if ($("decision").open) checkReason();
 }
 
 async function pollSession() {
   try {
-    renderSession(await api(sessionPath()));
+    const s = await api(sessionPath());
+    setOnline(true);
+    renderSession(s);
     if (state.sceneStale) embedScene();
   } catch (e) {
+    if (e.status === 401 || e.status === 403 || e.status === 404) {
+      // The token was revoked or the session deleted while the page was open.
+      showSignIn(`The service refused this page's token (${escapeHtml(e.message)}): nothing more can be done with it here.`);
+      return;
+    }
     $("headset-status").textContent = "service unreachable";
-    $("headset-status").className = "pill pill-off";
+    $("headset-status").className = "pill pill-lost";
     if (e.status === undefined) state.sceneStale = true; // no answer at all: the scene's link dropped too
-    if (e.status === 401 || e.status === 403) showSetupError(`The service refused the token (${escapeHtml(e.message)}). Open the URL that pipg demo printed.`);
+    setOnline(false, e.status === undefined ? "no answer; retrying every second…" : `it answers ${escapeHtml(e.message)}; retrying…`);
   }
 }
 
 // ------------------------------------------------------------------ targets
 
+const STATE_MARKS = { proposed: "?", approved: "✓", rejected: "✗" };
+
 function stateCell(t) {
   const a = t.approval;
   let sub = "";
-  if (t.state === "approved" && a) sub = (a.adjusted ? "adjusted · " : "") + (a.override ? "override · " : "") + (a.acked_at ? "on headset" : "sending…");
+  // "on headset" only while it is there to show it: after a drop the approval was delivered, no more.
+  const delivered = state.headsetConnected ? "on headset" : "delivered · headset offline";
+  if (t.state === "approved" && a) sub = (a.adjusted ? "adjusted · " : "") + (a.override ? "override · " : "") + (a.acked_at ? delivered : "sending…");
   if (t.state === "rejected" && t.reason) sub = t.reason;
-  return `<span class="state state-${t.state}">${t.state}${sub ? ` <span class="sub">${escapeHtml(sub)}</span>` : ""}</span>`;
+  return `<span class="state state-${t.state}">${t.state}</span>${sub ? ` <span class="sub">${escapeHtml(sub)}</span>` : ""}`;
 }
 
 function lowConfidence() {
@@ -199,28 +258,26 @@ function renderQuality(quality) {
   }
 }
 
+const planeInfo = (plane) => planeSpecs[plane] || {};
+const selectedTarget = () => state.targets.find((t) => t.plane === state.selected) || null;
+
 function renderTargets(doc) {
   const targets = doc.targets || [];
   state.registrationId = doc.registration_id;
   state.targets = targets;
   if ("quality" in doc) renderQuality(doc.quality);
-  const override = lowConfidence();
+  if (state.selected && !targets.some((t) => t.plane === state.selected)) state.selected = null;
   $("targets-empty").hidden = targets.length > 0;
   $("targets").hidden = targets.length === 0;
   const approved = targets.filter((t) => t.state === "approved").length;
-  $("targets-count").textContent = targets.length ? `${approved} of ${targets.length} approved` : "";
+  $("targets-count").textContent = targets.length ? `${approved}/${targets.length} approved` : "";
+  // A row selects its target (click, Enter or the arrow keys); the one set of actions is the card above.
   const rows = targets.map((t) => {
-    const busy = state.busy.has(t.plane);
-    const canApprove = !busy && !(t.state === "approved");
-    const canReject = !busy && t.state !== "rejected";
-    const title = planeTitles[t.plane] || t.landmark || "";
-    return `<tr data-plane="${escapeHtml(t.plane)}" data-state="${escapeHtml(t.state)}" title="${escapeHtml(t.rule || "")}">
-      <td><span class="plane-name">${escapeHtml(t.plane)}</span> ${stateCell(t)}<span class="plane-title">${escapeHtml(title)}</span></td>
-      <td class="actions">
-        <button class="btn btn-approve${override ? " override" : ""}" data-action="approve" data-plane="${escapeHtml(t.plane)}" ${canApprove ? "" : "disabled"}
-          ${override ? 'title="low-confidence registration: asks for the reason of the override"' : ""}>${override ? "Approve…" : "Approve"}</button>
-        <button class="btn btn-reject" data-action="reject" data-plane="${escapeHtml(t.plane)}" ${canReject ? "" : "disabled"}>Reject</button>
-      </td></tr>`;
+    const sel = t.plane === state.selected;
+    return `<tr data-plane="${escapeHtml(t.plane)}" data-state="${escapeHtml(t.state)}" tabindex="0"
+      class="${sel ? "selected" : ""}" aria-selected="${sel}" title="${escapeHtml(t.rule || "")}">
+      <td><span class="plane-name">${escapeHtml(t.plane)}</span><span class="plane-title">${escapeHtml(planeInfo(t.plane).title || t.landmark || "")}</span></td>
+      <td class="state-cell">${stateCell(t)}</td></tr>`;
   });
   const html = rows.join("");
   const tbody = $("targets").querySelector("tbody");
@@ -228,7 +285,120 @@ function renderTargets(doc) {
     tbody.innerHTML = html;
     tbody.dataset.html = html;
   }
+  renderTargetCard();
 }
+
+// The selected target: what it is, where the marker points, what the image should show, and its actions.
+function renderTargetCard() {
+  const t = selectedTarget();
+  $("target-none").hidden = !!t;
+  $("target-details").hidden = !t;
+  for (const id of ["approve", "reject"]) $(id).dataset.plane = t ? t.plane : "";
+  if (!t) return;
+  const info = planeInfo(t.plane);
+  const badge = $("target-badge");
+  badge.className = `badge badge-${t.state}`;
+  badge.textContent = `${STATE_MARKS[t.state] || ""} ${t.state}`;
+  $("target-title").textContent = info.title || t.plane;
+  $("target-plane").innerHTML = `${escapeHtml(t.plane)} · ${stateCell(t)}`;
+  $("target-rule").textContent = t.rule || "—";
+  $("target-marker").textContent = info.marker || "—";
+  $("target-view").textContent = info.expected_view || "—";
+  const card = $("target-refcard");
+  if (card.dataset.plane !== t.plane) {
+    card.innerHTML = window.pipgReferenceCard ? window.pipgReferenceCard(t.plane, info.marker) : "";
+    card.dataset.plane = t.plane;
+  }
+  $("target-ref").hidden = !card.innerHTML;
+  const busy = state.busy.has(t.plane);
+  const offline = !state.online;
+  const override = lowConfidence();
+  const adj = adjustmentFor(t);
+  const adjInfo = $("target-adjusted");
+  adjInfo.hidden = !adj;
+  if (adj) {
+    adjInfo.textContent = `Adjusted in the 3D scene: moved ${(100 * adj.distance_m).toFixed(1)} cm, turned ${adj.angle_deg.toFixed(0)}° from the proposal`
+      + (adj.within_limit ? "." : ` — beyond the ${(100 * adj.limit_m).toFixed(0)} cm limit: it cannot be approved.`);
+    adjInfo.classList.toggle("error", !adj.within_limit);
+  }
+  const approve = $("approve");
+  approve.textContent = adj ? "Approve adjusted pose…" : "Approve…";
+  approve.disabled = busy || offline || (adj ? !adj.within_limit : t.state === "approved");
+  approve.classList.toggle("override", override);
+  approve.title = offline ? "the service is unreachable" : override ? "low-confidence registration: asks for the reason of the override" : "";
+  $("reject").disabled = busy || offline || t.state === "rejected";
+  $("reject").title = offline ? "the service is unreachable" : "";
+}
+
+// Select a target here; from the page (not from the scene itself) the scene's viewer follows and frames it.
+function select(plane, from = "page") {
+  if (!state.targets.some((t) => t.plane === plane)) return;
+  state.selected = plane;
+  renderTargets({ registration_id: state.registrationId, targets: state.targets });
+  if (from === "page") sceneSelect(plane);
+}
+
+// ---- the link with the embedded scene's viewer (docs/console.md, "One viewer, one page").
+// The viewer's panel publishes its id, its selection and its adjusted pose in a tag of the scene's
+// document (the same origin as this page); the page's own selection goes to that viewer through the
+// service, which passes it to the 3D console.
+
+async function sceneSelect(plane) {
+  const v = state.viewer;
+  if (!v || v.selected === plane) return;
+  try {
+    await api(`${sessionPath()}/scene/viewers/${encodeURIComponent(v.id)}/select`, { method: "POST", body: JSON.stringify({ plane }) });
+  } catch (e) {
+    if (e.status !== 404) toast(`The 3D scene did not follow the selection (${e.message})`, true);
+  }
+}
+
+function readViewerTag() {
+  let tag = null;
+  try {
+    const doc = $("scene").contentDocument;
+    tag = doc && doc.querySelector("[data-pipg-viewer]");
+  } catch (_) { /* not loaded yet */ }
+  if (!tag) { state.viewer = null; return; }
+  let adjusted = null;
+  try { adjusted = tag.dataset.pipgAdjusted ? JSON.parse(tag.dataset.pipgAdjusted) : null; } catch (_) { adjusted = null; }
+  const v = { id: tag.dataset.pipgViewer, selected: tag.dataset.pipgSelected || null, adjusted };
+  const before = state.viewer;
+  state.viewer = v;
+  const newViewer = !before || before.id !== v.id;
+  if (newViewer && state.selected && v.selected !== state.selected) {
+    sceneSelect(state.selected); // a reconnected scene: give it this page's selection
+  } else if (v.selected && v.selected !== state.selected && (newViewer || v.selected !== before.selected)) {
+    select(v.selected, "scene"); // selected in the scene: the page follows
+  }
+  if (JSON.stringify(adjusted) !== JSON.stringify(before && before.adjusted)) renderTargetCard();
+}
+
+// The selected target's adjusted pose in the scene, if the viewer has one that differs from what is approved.
+function adjustmentFor(t) {
+  const a = state.viewer && state.viewer.adjusted;
+  if (!t || !a || a.plane !== t.plane) return null;
+  const approved = t.approval && t.approval.T_world_probe;
+  if (t.state === "approved" && approved && approved.flat().every((x, i) => Math.abs(x - a.T_world_probe.flat()[i]) < 1e-6)) return null;
+  return a;
+}
+
+$("targets").addEventListener("click", (ev) => {
+  const row = ev.target.closest("tr[data-plane]");
+  if (row) select(row.dataset.plane);
+});
+$("targets").addEventListener("keydown", (ev) => {
+  const row = ev.target.closest("tr[data-plane]");
+  if (!row) return;
+  const rows = [...$("targets").querySelectorAll("tbody tr[data-plane]")];
+  const i = rows.indexOf(row);
+  const next = ev.key === "ArrowDown" ? rows[i + 1] : ev.key === "ArrowUp" ? rows[i - 1] : ev.key === "Enter" || ev.key === " " ? row : null;
+  if (!next) return;
+  ev.preventDefault();
+  select(next.dataset.plane);
+  const focused = $("targets").querySelector(`tr[data-plane="${CSS.escape(next.dataset.plane)}"]`);
+  if (focused) focused.focus();
+});
 
 async function pollTargets() {
   try {
@@ -236,38 +406,94 @@ async function pollTargets() {
   } catch (_) { /* shown by pollSession */ }
 }
 
-// Approving a target of a low-confidence registration is an override: the expert confirms
-// having read the warning and says why (the service refuses it otherwise, 409). null: cancelled.
-function askOverrideReason(plane) {
-  const reasons = (state.quality.reasons || []).map((r) => `• ${r}`).join("\n");
-  const answer = window.prompt(
-    `Low-confidence registration — check before approving:\n${reasons}\n\n` +
-    `Approve ${plane} anyway? Say why (recorded in the audit log, at most ${MAX_OVERRIDE_REASON} characters):`, "");
-  if (answer === null) return null;
-  const reason = answer.trim();
-  if (!reason) { toast(`${plane}: not approved — an override needs a reason`, true); return null; }
-  if (reason.length > MAX_OVERRIDE_REASON) {
-    toast(`${plane}: not approved — the reason has ${reason.length} characters, at most ${MAX_OVERRIDE_REASON}`, true);
-    return null;
-  }
-  return reason;
+// ---- the decision dialog: approval confirms what is approved; a rejection and an override say why.
+
+let pendingDecision = null; // {action, plane, needsReason}
+
+function fact(term, text) {
+  return `<dt>${escapeHtml(term)}</dt><dd>${escapeHtml(text || "—")}</dd>`;
 }
 
-async function decide(action, plane) {
+function openDecision(action, plane) {
+  const t = state.targets.find((x) => x.plane === plane);
+  if (!t) return;
+  const info = planeInfo(plane);
+  const override = action === "approve" && lowConfidence();
+  const needsReason = action === "reject" || override;
+  const adj = action === "approve" ? adjustmentFor(t) : null;
+  pendingDecision = { action, plane, needsReason, pose: adj ? adj.T_world_probe : null };
+  const what = action === "approve" ? (adj ? "Approve the adjusted pose of" : "Approve") : "Reject";
+  $("decision-title").textContent = `${what} ${plane} — ${info.title || plane}?`;
+  const warning = $("decision-warning");
+  warning.hidden = !override;
+  warning.innerHTML = override
+    ? `<strong>Low-confidence registration — check before approving:</strong><ul>${(state.quality.reasons || []).map((r) => `<li>${escapeHtml(r)}</li>`).join("")}</ul>`
+    : "";
+  $("decision-facts").innerHTML = fact("Rule", t.rule) + fact("Marker", info.marker) + fact("Expected view", info.expected_view)
+    + (adj ? fact("Pose", `adjusted in the 3D scene: moved ${(100 * adj.distance_m).toFixed(1)} cm, turned ${adj.angle_deg.toFixed(0)}° from the proposal`) : "")
+    + (action === "approve" ? fact("Then", "the pose is sent to the headset's overlay") : fact("Then", "the target is not shown to the operator (withdrawn if it was sent)"));
+  $("decision-refcard").innerHTML = window.pipgReferenceCard ? window.pipgReferenceCard(plane, info.marker) : "";
+  const reason = $("decision-reason");
+  reason.value = "";
+  reason.hidden = !needsReason;
+  $("decision-reason-label").hidden = !needsReason;
+  $("decision-reason-label").textContent = override
+    ? `Why approve anyway? (recorded in the audit log, at most ${MAX_REASON} characters)`
+    : `Why reject it? (recorded in the audit log, at most ${MAX_REASON} characters)`;
+  const confirm = $("decision-confirm");
+  confirm.textContent = action === "approve" ? (override ? "Approve anyway (override)" : "Approve and send to the headset") : "Reject";
+  confirm.className = "btn " + (action === "approve" ? "btn-approve" + (override ? " override" : "") : "btn-danger");
+  checkReason();
+  $("decision").showModal();
+  (needsReason ? reason : confirm).focus();
+}
+
+// A reason is required where one is asked for, and the service takes at most MAX_REASON characters.
+function checkReason() {
+  const d = pendingDecision;
+  const n = $("decision-reason").value.trim().length;
+  const count = $("decision-count");
+  count.hidden = !(d && d.needsReason);
+  const over = n > MAX_REASON;
+  count.textContent = over ? `${n} characters: at most ${MAX_REASON}` : n ? `${n} of ${MAX_REASON} characters` : "a reason is required";
+  count.classList.toggle("error", over);
+  $("decision-confirm").disabled = !state.online || (d && d.needsReason && (n === 0 || over));
+}
+
+$("decision-reason").addEventListener("input", checkReason);
+$("decision-cancel").addEventListener("click", () => $("decision").close("cancel"));
+$("decision").addEventListener("close", () => { if ($("decision").returnValue !== "confirm") pendingDecision = null; });
+$("decision-form").addEventListener("submit", (ev) => {
+  ev.preventDefault();
+  const d = pendingDecision;
+  checkReason();
+  if (!d || $("decision-confirm").disabled) return;
+  const reason = $("decision-reason").value.trim();
+  pendingDecision = null;
+  $("decision").close("confirm");
+  decide(d.action, d.plane, d.needsReason ? reason : null, d.pose);
+});
+
+for (const id of ["approve", "reject"]) {
+  $(id).addEventListener("click", () => {
+    if (!$(id).disabled && $(id).dataset.plane) openDecision($(id).dataset.action, $(id).dataset.plane);
+  });
+}
+
+async function decide(action, plane, reason, pose = null) {
   const body = state.registrationId ? { registration_id: state.registrationId } : {};
-  if (action === "approve" && lowConfidence()) {
-    const reason = askOverrideReason(plane);
-    if (reason === null) return;
-    Object.assign(body, { override: true, override_reason: reason });
-  }
+  if (action === "approve" && pose) body.T_world_probe = pose;
+  if (action === "approve" && lowConfidence()) Object.assign(body, { override: true, override_reason: reason });
+  if (action === "reject" && reason) body.reason = reason;
   state.busy.add(plane);
-  renderTargets({ registration_id: state.registrationId, targets: state.targets });
+  renderTargetCard();
   try {
     const payload = Object.keys(body).length ? JSON.stringify(body) : undefined;
     const out = await api(`${sessionPath()}/targets/${encodeURIComponent(plane)}/${action}`, { method: "POST", body: payload });
     if (action === "approve") {
       const how = out.approval && out.approval.override ? " (override recorded)" : "";
-      toast(out.created === false ? `${plane}: already approved` : `${plane} approved${how} — ${out.sent ? "sent to the headset" : "the headset gets it when it connects"}`);
+      const adjusted = pose ? " (adjusted pose)" : "";
+      toast(out.created === false ? `${plane}: already approved` : `${plane} approved${adjusted}${how} — ${out.sent ? "sent to the headset" : "the headset gets it when it connects"}`);
     } else {
       toast(out.changed === false ? `${plane}: already rejected` : `${plane} rejected${out.withdrawn ? " — withdrawn from the headset" : ""}`);
     }
@@ -279,11 +505,6 @@ async function decide(action, plane) {
     await pollAudit();
   }
 }
-
-$("targets").addEventListener("click", (ev) => {
-  const btn = ev.target.closest("button[data-action]");
-  if (btn && !btn.disabled) decide(btn.dataset.action, btn.dataset.plane);
-});
 
 $("rerun").addEventListener("click", async () => {
   $("rerun").disabled = true;
@@ -363,11 +584,24 @@ function sampleFrames() {
   }
 }
 
+// A frozen video keeps its last frame: within 2 s of the last new frame it says so over the picture.
+const VIDEO_LOST_MS = 1000;
+
 function renderVideoStats() {
   sampleFrames();
+  const now = performance.now();
   for (const role of ROLES) {
     const s = state.video[role];
     const v = $(`video-${role}`);
+    if (s.frames !== s.lastFrames) { s.lastFrames = s.frames; s.lastAdvance = now; s.lostAt = null; }
+    s.lost = s.frames > 0 && now - s.lastAdvance > VIDEO_LOST_MS;
+    if (s.lost && !s.lostAt) s.lostAt = now; // read by the browser test: the overlay's delay after the last frame
+    const overlay = $(`${role}-lost`);
+    overlay.hidden = !s.lost;
+    if (s.lost) {
+      overlay.textContent = `Video lost — no new frame for ${((now - s.lastAdvance) / 1000).toFixed(0)} s` +
+        (state.headsetConnected ? "" : " (headset disconnected)");
+    }
     $(`${role}-stat`).textContent = s.frames
       ? `${s.fps.toFixed(0)} fps · ${v.videoWidth}×${v.videoHeight}`
       : state.pc ? "connecting…" : "waiting…";
@@ -410,30 +644,82 @@ async function connectVideo() {
   }
 }
 
+// ------------------------------------------------------------------ layout: tabs, enlarged videos
+
+function showTab(name) {
+  for (const t of ["targets", "history"]) {
+    $(`tab-${t}`).setAttribute("aria-selected", String(t === name));
+    $(`panel-${t}`).hidden = t !== name;
+  }
+}
+$("tab-targets").addEventListener("click", () => showTab("targets"));
+$("tab-history").addEventListener("click", () => showTab("history"));
+
+// A video enlarged over the page (the expert reads the ultrasound image, or the novice's hands); Esc,
+// the button again or a click beside it shrinks it back.
+function enlarge(role) {
+  const current = document.querySelector(".video-panel.enlarged");
+  if (current) current.classList.remove("enlarged");
+  const panel = role && (!current || current.querySelector("video").dataset.role !== role) ? $(`video-${role}`).closest(".video-panel") : null;
+  if (panel) panel.classList.add("enlarged");
+  $("video-backdrop").hidden = !panel;
+  for (const b of document.querySelectorAll("button.enlarge")) {
+    const on = panel && b.dataset.video === role;
+    b.textContent = on ? "✕" : "⤢";
+    b.setAttribute("aria-label", on ? "shrink the video" : "enlarge the video");
+  }
+}
+for (const b of document.querySelectorAll("button.enlarge")) b.addEventListener("click", () => enlarge(b.dataset.video));
+$("video-backdrop").addEventListener("click", () => enlarge(null));
+document.addEventListener("keydown", (ev) => { if (ev.key === "Escape" && !$("decision").open) enlarge(null); });
+
 // ------------------------------------------------------------------ start
 
-function showSetupError(html) {
+// The sign-in state: no dashboard at all (an idle-looking dashboard behind an error misleads), the
+// reason, and a form for the session and the expert token (kept in this tab's sessionStorage only).
+let polling = [];
+function showSignIn(html) {
+  for (const id of polling) clearInterval(id);
+  polling = [];
+  if (state.pc) { state.pc.close(); state.pc = null; }
+  $("dashboard").hidden = true;
+  $("banners").hidden = true;
+  $("quality-banner").hidden = true;
+  $("signin").hidden = false;
   const el = $("setup-error");
   el.innerHTML = html;
-  el.hidden = false;
+  el.hidden = !html;
+  if (cfg.session) $("signin-session").value = cfg.session;
+  document.title = "PIPG — sign in";
 }
+
+$("signin-form").addEventListener("submit", (ev) => {
+  ev.preventDefault();
+  const session = $("signin-session").value.trim();
+  const token = $("signin-token").value.trim();
+  if (!session || !token) return;
+  sessionStorage.setItem("pipg", JSON.stringify({ session, token }));
+  location.replace(`${location.pathname}?session=${encodeURIComponent(session)}`);
+});
 
 // The token is checked first, with a call that only the session's expert token may make (the
 // audit log; the session itself also answers the headset token). Nothing of the session, and no
-// scene, is shown before the service accepts it. Refused: an error, and nothing else. No answer: retry.
+// scene, is shown before the service accepts it. Refused: the sign-in state, and nothing else. No
+// answer: the offline banner, and retry.
 async function validateToken() {
   for (;;) {
     try {
-      return await api(`${sessionPath()}/audit`);
+      const audit = await api(`${sessionPath()}/audit`);
+      setOnline(true);
+      return audit;
     } catch (e) {
       if (e.status === undefined || e.status >= 500) {
-        showSetupError(`The service does not answer (${escapeHtml(e.message)}); retrying…`);
+        setOnline(false, `${escapeHtml(e.message)}; retrying…`);
         await new Promise((resolve) => setTimeout(resolve, 2000));
         continue;
       }
       const why = { 401: "unknown token", 403: "this token is not this session's expert token", 404: "no such session" }[e.status] || "refused";
-      showSetupError(`The service refused this page's session or token: ${why} (${escapeHtml(e.message)}). ` +
-        "Open the URL that <code>pipg demo</code> printed.");
+      showSignIn(`The service refused this page's session or token: ${why} (${escapeHtml(e.message)}).`);
       return null;
     }
   }
@@ -444,7 +730,7 @@ async function validateToken() {
 async function loadSpec() {
   try {
     const spec = await api("/api/spec");
-    for (const p of spec.planes) planeTitles[p.plane] = p.title;
+    for (const p of spec.planes) planeSpecs[p.plane] = p;
   } catch (e) {
     toast(`Could not read the service's spec (${e.message}): plane titles are missing`, true);
   }
@@ -452,21 +738,26 @@ async function loadSpec() {
 
 async function main() {
   if (!cfg.session || !cfg.token) {
-    showSetupError("This page needs <code>?session=…&amp;token=…</code>: open the URL that <code>pipg demo</code> printed.");
+    showSignIn(cfg.session ? "This address names a session but carries no token (a bookmark or a copied address does not): "
+      + "open the session's link again, or sign in below." : "");
     return;
   }
   const audit = await validateToken();
   if (audit === null) return;
-  $("setup-error").hidden = true;
+  $("signin").hidden = true;
+  $("dashboard").hidden = false;
   await loadSpec();
   renderAudit(audit.entries || []);
   embedScene();
   pollSession();
   pollTargets();
-  setInterval(pollSession, POLL_MS);
-  setInterval(pollTargets, POLL_MS);
-  setInterval(pollAudit, AUDIT_POLL_MS);
-  setInterval(renderVideoStats, 500);
+  polling = [
+    setInterval(pollSession, POLL_MS),
+    setInterval(pollTargets, POLL_MS),
+    setInterval(pollAudit, AUDIT_POLL_MS),
+    setInterval(renderVideoStats, 250),
+    setInterval(readViewerTag, 250),
+  ];
 }
 
 main();

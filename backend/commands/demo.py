@@ -325,7 +325,7 @@ class Demo:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             c = self.console
-            if c is not None and c.registration_id is not None and c.scene is not None and c.scene.targets:
+            if c is not None and c.registration_id is not None and c.targets:
                 return c.registration_id
             job = c.status.latest_job if c is not None and c.status is not None else None
             if job is not None and job.state in ("failed", "cancelled"):
@@ -415,7 +415,7 @@ def run(args: argparse.Namespace) -> int:
         wait = 600.0 if deadline is None else max(1.0, deadline - time.monotonic())
         rid = demo.wait_for_registration(wait)
         console = demo.console
-        n = len(console.scene.targets) if console is not None and console.scene is not None else 0
+        n = len(console.targets) if console is not None else 0
         demo.say(f"registration {rid[:8]} ready: {n} probe targets proposed")
         out("")
         out("Open the expert console:")

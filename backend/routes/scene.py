@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
+from collections.abc import AsyncIterator
 from typing import Annotated
 from urllib.parse import quote
 
@@ -19,12 +21,14 @@ from fastapi import (
     APIRouter,
     Depends,
     HTTPException,
+    Path,
     Query,
     Request,
     Response,
     WebSocket,
     status,
 )
+from fastapi.responses import StreamingResponse
 from starlette.requests import HTTPConnection
 from starlette.websockets import WebSocketDisconnect
 from websockets.asyncio.client import ClientConnection, connect
@@ -33,8 +37,8 @@ from websockets.typing import Subprotocol
 
 from backend.auth import Principal, require_role
 from backend.routes import AUTH_ERRORS, ApiRoute, Responses
-from backend.scenes import SceneEndpoint, SceneRegistry, SceneTickets, TicketRefused
-from backend.schemas import ErrorResponse, SceneTicket
+from backend.scenes import SceneEndpoint, SceneRegistry, SceneRequests, SceneTickets, TicketRefused
+from backend.schemas import VIEWER_ID_PATTERN, ErrorResponse, SceneSelect, SceneSelectResult, SceneTicket
 
 log = logging.getLogger(__name__)
 
@@ -57,8 +61,15 @@ def scene_tickets(conn: HTTPConnection) -> SceneTickets:
     return conn.app.state.scene_tickets
 
 
+def scene_requests(conn: HTTPConnection) -> SceneRequests:
+    return conn.app.state.scene_requests
+
+
 Registry = Annotated[SceneRegistry, Depends(scene_registry)]
 Tickets = Annotated[SceneTickets, Depends(scene_tickets)]
+Requests = Annotated[SceneRequests, Depends(scene_requests)]
+#: Seconds between keep-alive comments on the scene-request stream (how soon a console that stops notices).
+REQUESTS_HEARTBEAT_S = 2.0
 
 
 def _endpoint(registry: SceneRegistry, session_id: str) -> SceneEndpoint:
@@ -101,6 +112,58 @@ async def issue_ticket(
         client=client_path(session_id),
         websocket=f"{websocket_path(session_id)}?ticket={quote(ticket)}",
     )
+
+
+@router.post(
+    "/api/sessions/{session_id}/scene/viewers/{viewer}/select",
+    response_model=SceneSelectResult,
+    summary="Select (and frame) a target in one viewer of the 3D scene (expert token)",
+    description=(
+        "The expert page's selection, for the viewer embedded in the same page: `viewer` is the id that "
+        "viewer's panel publishes (docs/console.md). The request is passed to the session's 3D console, which "
+        "follows `GET .../scene/requests`; `delivered` says whether one does. Nothing is stored."
+    ),
+    responses={**AUTH_ERRORS, **_NO_SCENE},
+)
+async def select_in_viewer(
+    session_id: str,
+    viewer: Annotated[str, Path(pattern=VIEWER_ID_PATTERN, description="the viewer's id, from its panel")],
+    body: SceneSelect,
+    who: Annotated[Principal, Depends(require_role("expert"))],
+    registry: Registry,
+    requests: Requests,
+) -> SceneSelectResult:
+    _endpoint(registry, session_id)
+    return SceneSelectResult(delivered=requests.publish(session_id, viewer, body.plane) > 0)
+
+
+@router.get(
+    "/api/sessions/{session_id}/scene/requests",
+    summary="The page's requests to its viewers, as server-sent events (expert token: the 3D console)",
+    description=(
+        "`text/event-stream`: an `event: select` per request posted to `.../scene/viewers/{viewer}/select` while "
+        'the stream is open, `data` `{"seq", "viewer", "plane"}`; comment lines (`: keep-alive`) every '
+        f"{REQUESTS_HEARTBEAT_S:g} s. Requests posted while nothing follows are lost (the poster is told)."
+    ),
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/event-stream": {}}}, **AUTH_ERRORS},
+)
+async def follow_scene_requests(
+    session_id: str, who: Annotated[Principal, Depends(require_role("expert"))], requests: Requests
+):
+    async def events() -> AsyncIterator[str]:
+        with requests.follow(session_id) as queue:
+            yield ": following\n\n"
+            while True:
+                try:
+                    r = await asyncio.wait_for(queue.get(), REQUESTS_HEARTBEAT_S)
+                except TimeoutError:
+                    yield ": keep-alive\n\n"
+                    continue
+                data = json.dumps({"seq": r.seq, "viewer": r.viewer, "plane": r.plane})
+                yield f"id: {r.seq}\nevent: select\ndata: {data}\n\n"
+
+    return StreamingResponse(events(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"})
 
 
 @router.get(

@@ -11,6 +11,7 @@ from backend.routes import ApiRoute
 from backend.schemas import Health, PlaneSpec, Spec
 from backend.settings import Settings
 from pipeline import spec
+from pipeline.guidance import RULES, marker_description
 
 router = APIRouter(tags=["system"], route_class=ApiRoute)
 
@@ -40,7 +41,10 @@ async def get_spec(request: Request) -> Spec:
         presets=list(spec.PRESETS),
         default_preset=spec.DEFAULT_PRESET,
         postures=list(spec.POSTURES),
-        planes=[PlaneSpec(plane=p, title=t) for p, t in spec.PLANE_TITLES.items()],
+        planes=[
+            PlaneSpec(plane=p, title=t, marker=marker_description(p), expected_view=RULES[p].expected_view)
+            for p, t in spec.PLANE_TITLES.items()
+        ],
         job_states=list(spec.JOB_STATES),
         target_states=list(spec.TARGET_STATES),
         result_files=list(spec.RESULT_FILES),

@@ -115,14 +115,29 @@ class Aim:
             return f"toward the {self.landmark.replace('_', ' ')}"
         if self.line is not None:
             return f"toward the {self.line.replace('_', ' ')}"
+        hours = self.clock_hours()
+        if hours is not None:
+            return f"at {clock_position(hours)}"
         d = np.asarray(self.direction, dtype=np.float64)
         d = d / np.linalg.norm(d)
-        if abs(d[2]) < 1e-9:  # in the frontal plane: a clock position
-            hours = (np.degrees(np.arctan2(d[0], d[1])) / 30.0) % 12
-            h = int(hours) or 12
-            m = int(round((hours - int(hours)) * 60))
-            return f"at {h}:{m:02d}"
         return f"along thorax ({d[0]:.2f}, {d[1]:.2f}, {d[2]:.2f})"
+
+    def clock_hours(self) -> float | None:
+        """A frontal-plane direction as hours on the chest's clock, in [0, 12) (None for other aims)."""
+        if self.direction is None:
+            return None
+        d = np.asarray(self.direction, dtype=np.float64)
+        d = d / np.linalg.norm(d)
+        if abs(d[2]) >= 1e-9:
+            return None
+        return float((np.degrees(np.arctan2(d[0], d[1])) / 30.0) % 12)
+
+
+def clock_position(hours: float) -> str:
+    """Hours on the chest's clock as ``"H:MM"`` (0 reads 12:00)."""
+    minutes = int(round((hours % 12) * 60)) % 720
+    h, m = divmod(minutes, 60)
+    return f"{h or 12}:{m:02d}"
 
 
 #: Common aims. Marker directions are clock positions on the chest as the operator faces it,
@@ -160,6 +175,8 @@ class ScanPlaneRule:
             view cannot be taken there. Each posture is in exactly one of the two.
         description: The rule in words (what :attr:`ProbeTarget.rule` carries).
         source: Guideline source.
+        expected_view: What the ultrasound image shows when the probe is right, in a clinician's words
+            (the console shows it before an approval, so that the expert knows what the novice should see).
     """
 
     plane: str
@@ -171,6 +188,7 @@ class ScanPlaneRule:
     description: str
     source: str
     postures: tuple[str, ...]
+    expected_view: str
     not_offered: tuple[tuple[str, str], ...] = ()
     tilt_reference: str = "skin"
     rotate_from: str | None = None
@@ -184,6 +202,8 @@ class ScanPlaneRule:
             raise GuidanceError(f"rule {self.plane!r}: tilt_reference must be 'skin' or 'thorax'")
         if self.rotate_from is None and self.marker_toward is None:
             raise GuidanceError(f"rule {self.plane!r}: needs marker_toward or rotate_from")
+        if not self.expected_view.strip():
+            raise GuidanceError(f"rule {self.plane!r}: needs the view it expects (expected_view)")
         if self.beam_tilt is not None and not 0.0 <= self.beam_tilt < np.pi / 2:
             raise GuidanceError(f"rule {self.plane!r}: beam_tilt must be in [0, 90°)")
         excluded = [p for p, _ in self.not_offered]
@@ -253,6 +273,7 @@ def _lung(
     source: str,
     postures: tuple[str, ...],
     not_offered: tuple[tuple[str, str], ...] = (),
+    expected_view: str = "",
 ) -> ScanPlaneRule:
     return ScanPlaneRule(
         plane=plane,
@@ -265,9 +286,14 @@ def _lung(
         source=source,
         postures=postures,
         not_offered=not_offered,
+        expected_view=expected_view or _PLEURA_VIEW,
     )
 
 
+_PLEURA_VIEW = (
+    "two rib shadows with the bright pleural line between them, about 0.5 cm deeper than the ribs (the bat "
+    "sign); the pleura sliding with each breath and A-lines repeating it below"
+)
 _BLUE = "Lichtenstein's BLUE protocol (Chest 2015;147:1659); U of T PIE lung POCUS"
 _PLAX_SITE = (
     ("ics3_left_sternal_border", 0.25),
@@ -314,6 +340,10 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
                 "shoulder (10:30)"
             ),
             source="U of T PIE FoCUS (PLAX): left sternal border, 3rd-4th ICS, indicator to the right shoulder",
+            expected_view=(
+                "the left ventricle's long axis across the screen: the RV outflow tract in the near field, the septum "
+                "and the LV posterior wall, the mitral and aortic valves, the aortic root and the left atrium"
+            ),
             postures=_WINDOWS_FREE,
             not_offered=_CARDIAC_NOT_OFFERED,
         ),
@@ -328,6 +358,10 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
             rotation=_deg(90.0),
             description="PLAX window rotated 90° clockwise; marker toward the left shoulder (1:30)",
             source="U of T PIE FoCUS (PSAX): from PLAX rotate 90° clockwise, indicator to the left shoulder",
+            expected_view=(
+                "the left ventricle in cross-section, a ring with two papillary muscles, the RV a crescent beside it; "
+                "tilting finds the mitral 'fish mouth' and the aortic valve's three cusps"
+            ),
             postures=_WINDOWS_FREE,
             not_offered=_CARDIAC_NOT_OFFERED,
         ),
@@ -346,6 +380,10 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
                 "U of T PIE FoCUS (A4C): apex at the PMI, indicator to the left axilla, "
                 "beam aimed at the right shoulder"
             ),
+            expected_view=(
+                "all four chambers with the apex at the top: the septum running down the middle, the left ventricle "
+                "and atrium on the screen's right, the mitral and tricuspid valves"
+            ),
             postures=_WINDOWS_FREE,
             not_offered=_CARDIAC_NOT_OFFERED,
         ),
@@ -363,6 +401,10 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
             source=(
                 "U of T PIE FoCUS (subcostal): subxiphoid, probe flat on the abdomen, aim at the left shoulder, "
                 "indicator to the patient's left"
+            ),
+            expected_view=(
+                "the four chambers seen through the liver: the liver in the near field, the right ventricle nearest "
+                "to it, the septum oblique; the pericardium around the heart"
             ),
             postures=_SUBCOSTAL,
             not_offered=(
@@ -383,6 +425,10 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
                 "cranially through the liver"
             ),
             source="U of T PIE FoCUS (IVC): from the subcostal view rotate 90° counter-clockwise, indicator cephalad",
+            expected_view=(
+                "the inferior vena cava along its length through the liver, entering the right atrium, with a hepatic "
+                "vein joining it; its diameter is read 1-2 cm from the atrium"
+            ),
             postures=_SUBCOSTAL,
             not_offered=(
                 ("prone", _PRONE_EPIGASTRIUM),
@@ -405,6 +451,10 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
                 "ASE comprehensive TTE guideline (2019), suprasternal window: transducer in the notch aimed "
                 "inferiorly, indicator toward the left shoulder"
             ),
+            expected_view=(
+                "the aortic arch in its long axis with the brachiocephalic, left common carotid and left subclavian "
+                "arteries leaving it, the right pulmonary artery in cross-section below it"
+            ),
             postures=_WINDOWS_FREE,
             not_offered=(("prone", _PRONE_NOTCH),),
         ),
@@ -421,6 +471,10 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
                 _BLUE + ": the phrenic point is where the lower edge of the lower hand (the diaphragm) meets "
                 "the midaxillary line",
                 _EVERY_POSTURE,
+                expected_view=(
+                    "the pleural line between rib shadows and, at its lower end, the diaphragm with the liver or "
+                    "the spleen below it; the lung sliding down over them with each breath (the curtain sign)"
+                ),
             )
         )
     for side in ("right", "left"):
@@ -433,6 +487,10 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
                 _BLUE + ": the costophrenic recess lies at the lower lung border on the posterior axillary line; "
                 "the PLAPS point is on the same line at the lower BLUE point's level, a few cm higher",
                 _EVERY_POSTURE,
+                expected_view=(
+                    "the costophrenic recess above the diaphragm, with the curtain sign in a normal lung; an "
+                    "effusion is dark above the diaphragm, a consolidation looks like tissue (PLAPS)"
+                ),
             )
         )
     order = {p: i for i, p in enumerate(PLANES)}
@@ -443,6 +501,50 @@ def _build_rules() -> dict[str, ScanPlaneRule]:
 
 #: The rule of every scan plane, keyed and ordered as in docs/conventions.md.
 RULES: Mapping[str, ScanPlaneRule] = MappingProxyType(_build_rules())
+
+
+#: The marker's clock positions the rules use, in words (the patient's sides: as the console names them).
+_CLOCK_WORDS: Mapping[str, str] = MappingProxyType(
+    {
+        "12:00": "cephalad, toward the head",
+        "1:30": "toward the patient's left shoulder",
+        "2:00": "toward the patient's left axilla",
+        "3:00": "to the patient's left",
+        "6:00": "caudal, toward the feet",
+        "9:00": "to the patient's right",
+        "10:30": "toward the patient's right shoulder",
+    }
+)
+
+
+def marker_clock(plane: str) -> str:
+    """Where a plane's orientation marker points, as a clock position on the chest (12 cephalad, 3 the
+    patient's left, as the operator faces the chest); a rotated plane from its base plane's marker.
+
+    Raises:
+        GuidanceError: unknown plane, or a marker aim out of the frontal plane.
+    """
+    rule = RULES.get(plane)
+    if rule is None:
+        raise GuidanceError(f"unknown scan plane {plane!r}; planes: {', '.join(RULES)}")
+    if rule.rotate_from is not None:
+        base = marker_clock(rule.rotate_from)
+        h, m = (int(x) for x in base.split(":"))
+        # Clockwise as the operator sees it: the clock's own direction.
+        return clock_position(h + m / 60.0 + np.degrees(rule.rotation) / 30.0)
+    assert rule.marker_toward is not None  # __post_init__: a rule that rotates no other has a marker aim
+    hours = rule.marker_toward.clock_hours()
+    if hours is None:
+        raise GuidanceError(f"rule {plane!r}: its marker aim is not a clock position")
+    return clock_position(hours)
+
+
+def marker_description(plane: str) -> str:
+    """The orientation marker's direction in words with its clock position, e.g. ``"toward the
+    patient's right shoulder (10:30)"``."""
+    clock = marker_clock(plane)
+    words = _CLOCK_WORDS.get(clock)
+    return f"{words} ({clock})" if words else f"at {clock} on the chest's clock"
 
 
 _PAPER_LEFT_LATERAL = "not offered in the paper's left lateral decubitus: out of reach in its setup (Lee et al. 2026)"

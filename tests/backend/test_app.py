@@ -9,6 +9,8 @@ FILES_PATH = "/api/sessions/{session_id}/registrations/{registration_id}/files/{
 CAPTURE_PATH = "/api/sessions/{session_id}/captures/{capture_id}"
 #: viser's client files, served without a token (the scene comes only over the ticketed websocket).
 SCENE_CLIENT_PATH = "/api/sessions/{session_id}/scene/client/{asset}"
+#: The 3D console follows the page's requests for its viewers here (server-sent events).
+SCENE_REQUESTS_PATH = "/api/sessions/{session_id}/scene/requests"
 
 
 def test_openapi_is_complete(server):
@@ -37,6 +39,8 @@ def test_openapi_is_complete(server):
         ("get", "/api/deleted-sessions"),
         ("get", "/api/deleted-sessions/{session_id}"),
         ("post", "/api/sessions/{session_id}/scene/tickets"),
+        ("post", "/api/sessions/{session_id}/scene/viewers/{viewer}/select"),
+        ("get", SCENE_REQUESTS_PATH),
         ("get", SCENE_CLIENT_PATH),
     }
     assert {(m, p) for p, ops in paths.items() for m in ops} == expected
@@ -45,7 +49,8 @@ def test_openapi_is_complete(server):
         for method, op in ops.items():
             assert op.get("summary") and set(op["tags"]) <= tags, (method, path)
             ok = next(c for c in ("200", "201", "202", "204") if c in op["responses"])
-            if ok != "204" and path not in ("/api/jobs/{job_id}/events", FILES_PATH, CAPTURE_PATH, SCENE_CLIENT_PATH):
+            streams = ("/api/jobs/{job_id}/events", SCENE_REQUESTS_PATH)
+            if ok != "204" and path not in (*streams, FILES_PATH, CAPTURE_PATH, SCENE_CLIENT_PATH):
                 schema = op["responses"][ok]["content"]["application/json"]["schema"]
                 assert "$ref" in schema, f"{method} {path} has no response model"
             if path not in ("/api/health", "/api/spec", SCENE_CLIENT_PATH):
@@ -54,7 +59,8 @@ def test_openapi_is_complete(server):
     assert {"application/zip", "multipart/form-data"} <= set(upload["requestBody"]["content"])
     assert {"413", "422"} <= set(upload["responses"])
     assert spec["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
-    assert "text/event-stream" in paths["/api/jobs/{job_id}/events"]["get"]["responses"]["200"]["content"]
+    for stream in ("/api/jobs/{job_id}/events", SCENE_REQUESTS_PATH):
+        assert "text/event-stream" in paths[stream]["get"]["responses"]["200"]["content"]
     approve = paths["/api/sessions/{session_id}/targets/{plane}/approve"]["post"]
     assert {"404", "422"} <= set(approve["responses"])
     body = spec["components"]["schemas"]["RegistrationRequest"]["properties"]

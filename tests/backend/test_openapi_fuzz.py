@@ -123,7 +123,11 @@ def _settings(data_dir) -> Settings:
 #: generates its tests at collection (its fixture-based loader does not work with this pytest).
 #: The live server must serve the same schema (checked below).
 SPEC = create_app(_settings("unused")).openapi()
-schema = schemathesis.openapi.from_dict(SPEC, config=_config())
+# The scene-request stream is the console's: it stays open as long as its follower does (no response ends
+# it), so a generated call would only time out. tests/backend/test_scene_requests.py covers it.
+schema = schemathesis.openapi.from_dict(SPEC, config=_config()).exclude(
+    method="GET", path="/api/sessions/{session_id}/scene/requests"
+)
 
 
 def test_the_live_server_serves_the_schema_that_is_fuzzed(live):

@@ -6,6 +6,7 @@ import httpx
 
 from backend.settings import Settings
 from pipeline import spec
+from pipeline.guidance import RULES, marker_description
 from tests.backend.support import LiveServer
 
 
@@ -19,7 +20,10 @@ def test_the_spec_is_open_and_names_what_the_service_uses(server):
         "presets": list(spec.PRESETS),
         "default_preset": spec.DEFAULT_PRESET,
         "postures": list(spec.POSTURES),
-        "planes": [{"plane": p, "title": t} for p, t in spec.PLANE_TITLES.items()],
+        "planes": [
+            {"plane": p, "title": t, "marker": marker_description(p), "expected_view": RULES[p].expected_view}
+            for p, t in spec.PLANE_TITLES.items()
+        ],
         "job_states": list(spec.JOB_STATES),
         "target_states": list(spec.TARGET_STATES),
         "result_files": list(spec.RESULT_FILES),

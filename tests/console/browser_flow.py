@@ -157,6 +157,26 @@ def frames(page) -> dict:
     return page.evaluate("({fpv: window.pipg.video.fpv.frames, ultrasound: window.pipg.video.ultrasound.frames})")
 
 
+def open_decision(page, action: str, plane: str) -> str:
+    """Select ``plane`` in the targets list and press the card's Approve or Reject: the decision dialog opens.
+
+    Returns:
+        The dialog's text (what the expert reads before confirming).
+    """
+    page.click(f"#targets tr[data-plane={plane}]")
+    page.wait_for_selector(f"#{action}[data-plane={plane}]:not([disabled])", timeout=15_000)
+    page.click(f"#{action}")
+    page.wait_for_selector("#decision[open]", timeout=5_000)
+    return page.inner_text("#decision")
+
+
+def approve_on_page(page, plane: str) -> str:
+    """Approve ``plane`` as an expert does: select it, Approve, read the dialog, confirm. Returns the dialog's text."""
+    text = open_decision(page, "approve", plane)
+    page.click("#decision-confirm")
+    return text
+
+
 def run(screenshot: Path) -> dict:
     from playwright.sync_api import sync_playwright
 
@@ -210,11 +230,19 @@ def run(screenshot: Path) -> dict:
                 "the scene's nodes",
             )
             out["scene_ready_s"] = round(time.perf_counter() - t, 1)
-            # Steady-state frame rates once the page is idle, and what the backend receives.
-            f0, t0 = frames(page), time.perf_counter()
-            time.sleep(5)
-            f1, t1 = frames(page), time.perf_counter()
-            out["video_fps_steady"] = {k: round((f1[k] - f0[k]) / (t1 - t0), 1) for k in f0}
+            # Steady-state frame rates once the page is idle, and what the backend receives. Software WebGL
+            # on a loaded 2-core machine can starve the player for seconds after the scene arrives: the best
+            # of three 4 s windows is the steady rate (each window is reported).
+            windows = []
+            for _ in range(3):
+                f0, t0 = frames(page), time.perf_counter()
+                time.sleep(4)
+                f1, t1 = frames(page), time.perf_counter()
+                windows.append({k: round((f1[k] - f0[k]) / (t1 - t0), 1) for k in f0})
+                if min(windows[-1].values()) > 5:
+                    break
+            out["video_fps_windows"] = windows
+            out["video_fps_steady"] = max(windows, key=lambda w: min(w.values()))
             out["backend_fps"] = page.evaluate(
                 "Object.fromEntries(Object.entries(window.pipg.session.video || {}).map(([k, v]) => [k, v.fps]))"
             )
@@ -222,8 +250,12 @@ def run(screenshot: Path) -> dict:
             # Software WebGL draws a warning over the scene; a GPU browser never shows it.
             viser.evaluate("document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())")
             # 4. Approve plax on the page.
+            dialog = open_decision(page, "approve", "plax")
+            for words in ("Parasternal long axis", "left sternal border", "right shoulder (10:30)", "left ventricle"):
+                if words not in dialog:
+                    raise Failure(f"the approval dialog does not say {words!r}: {dialog!r}")
             t_click = time.perf_counter()
-            page.click("button[data-action=approve][data-plane=plax]")
+            page.click("#decision-confirm")
             demo.wait_line(r"headset \| APPROVED plax", 60)
             out["approve_to_headset_s"] = round(time.perf_counter() - t_click, 2)
             wait_for(
@@ -248,12 +280,32 @@ def run(screenshot: Path) -> dict:
             page.screenshot(path=str(screenshot))
             out["screenshot"] = str(screenshot)
             # The second approval ends the demo (--exit-after-approvals 2).
-            page.click("button[data-action=approve][data-plane=a4c]")
+            approve_on_page(page, "a4c")
             demo.wait_line(r"headset \| APPROVED a4c", 60)
+            # 5. The demo now stops (service, console, headset): the page says so and offers no action.
+            rc = demo.proc.wait(60)
+            t_stop = time.perf_counter()
+            wait_for(page, "!document.getElementById('banner-offline').hidden", 10, "the service-unreachable banner")
+            wait_for(
+                page,
+                "['fpv', 'ultrasound'].every(r => !document.getElementById(r + '-lost').hidden)",
+                10,
+                "the video-lost overlays",
+            )
+            lag = page.evaluate(
+                "Object.fromEntries(['fpv', 'ultrasound'].map(r => [r, "
+                "(window.pipg.video[r].lostAt - window.pipg.video[r].lastAdvance) / 1000]))"
+            )
+            out["video_lost_after_last_frame_s"] = {k: round(v, 2) for k, v in lag.items()}
+            if max(lag.values()) > 2.0:
+                raise Failure(f"the video-lost overlay came more than 2 s after the last frame: {lag}")
+            out["offline_banner_after_exit_s"] = round(time.perf_counter() - t_stop, 1)
+            page.click("#targets tr[data-plane=psax]")
+            if not (page.is_disabled("#approve") and page.is_disabled("#reject")):
+                raise Failure("Approve / Reject stay enabled while the service is unreachable")
             if errors:
                 raise Failure(f"page errors: {errors}")
             browser.close()
-        rc = demo.proc.wait(60)
         out["demo_exit"] = rc
         if rc != 0:
             raise Failure(f"the demo exited with {rc}:\n{demo.tail()}")

@@ -43,9 +43,9 @@ def demo():
 @pytest.fixture(scope="session")
 def registration(demo):
     """(RegistrationResult, Capture) of the demo's patient, as the console received them."""
-    scene = demo.console.scene
-    assert scene.result is not None and scene.capture is not None
-    return scene.result, scene.capture
+    console = demo.console
+    assert console.result is not None and console.capture is not None
+    return console.result, console.capture
 
 
 @pytest.fixture

@@ -27,15 +27,23 @@ import shutil
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 from urllib.parse import urlsplit
 
 import httpx
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 CHROMIUM = "/usr/bin/chromium"
 SCREENSHOT = REPO / "artifacts" / "console-screenshot.png"
+#: How many action buttons a person can see on the page (hidden panels' buttons are not counted).
+VISIBLE_ACTIONS = (
+    "[...document.querySelectorAll('button[data-action], #rerun, #register-newer')]"
+    ".filter(b => b.getClientRects().length > 0).length"
+)
 
 
 def _netns() -> list[str] | None:
@@ -63,6 +71,48 @@ MISSING = (
 REQUIRED = os.environ.get("PIPG_REQUIRE_BROWSER", "") == "1"
 #: What the page-only test lacks: the browser test's needs but the network namespace.
 PAGE_MISSING = MISSING if MISSING is not None and (MISSING.startswith(CHROMIUM) or "playwright" in MISSING) else None
+
+
+@dataclass
+class Registered:
+    """A running service with one session whose capture is registered (its job stored a given result)."""
+
+    srv: Any
+    session: dict
+    url: str  #: the session's API URL
+    expert: dict[str, str]  #: the expert's bearer header
+    upload: dict[str, str]  #: the headset's, for a capture upload
+
+    @property
+    def page_url(self) -> str:
+        return f"{self.srv.url}/?session={self.session['id']}&token={self.session['expert_token']}"
+
+
+def start_registered(tmp_path: Path, rng, result: Path | None = None) -> Registered:
+    """Start a service whose registration job stores ``result`` (default a small written one), open a
+    session, upload a capture and register it. The caller stops ``.srv``."""
+    from backend.settings import Settings
+    from tests.backend.support import LiveServer, StoredResult, bearer, capture_zip, poll_until, write_result
+
+    stored = StoredResult(result if result is not None else write_result(tmp_path / "r"))
+    srv = LiveServer(Settings(data_dir=tmp_path / "data"), register=stored).start()
+    try:
+        s = httpx.post(f"{srv.url}/api/sessions").json()
+        r = Registered(
+            srv,
+            s,
+            f"{srv.url}/api/sessions/{s['id']}",
+            bearer(s["expert_token"]),
+            {**bearer(s["headset_token"]), "content-type": "application/zip"},
+        )
+        httpx.post(f"{r.url}/captures", content=capture_zip(tmp_path, rng), headers=r.upload).raise_for_status()
+        job = httpx.post(f"{r.url}/registrations", headers=r.expert).json()
+        job_url = f"{srv.url}/api/jobs/{job['job_id']}"
+        poll_until(lambda: httpx.get(job_url, headers=r.expert).json()["state"] == "done", what="the registration job")
+        return r
+    except BaseException:
+        srv.stop()
+        raise
 
 
 @pytest.fixture(scope="module")
@@ -133,6 +183,7 @@ def test_the_page_warns_of_a_low_confidence_registration_and_approves_only_with_
     from backend.settings import Settings
     from console.palette import STATE_COLORS
     from console.state import LOW_CONFIDENCE_TITLE
+    from pipeline.guidance import RULES, marker_description
     from tests.backend.support import (
         LOW_CONFIDENCE_QUALITY,
         LiveServer,
@@ -141,6 +192,7 @@ def test_the_page_warns_of_a_low_confidence_registration_and_approves_only_with_
         capture_zip,
         write_result,
     )
+    from tests.console.browser_flow import open_decision
 
     srv = LiveServer(
         Settings(data_dir=tmp_path / "data"),
@@ -205,38 +257,52 @@ def test_the_page_warns_of_a_low_confidence_registration_and_approves_only_with_
             ".getBoundingClientRect().top >= p.querySelector('video').getBoundingClientRect().bottom - 0.5)"
         )
         assert page.evaluate(below) == [True] * 2, "a caption lies over its video"
-        approve = "button[data-action=approve][data-plane=plax]"
-        assert page.inner_text(approve) == "Approve…"
-        # Cancelling the prompt approves nothing.
-        prompts: list[str] = []
-        page.once("dialog", lambda d: (prompts.append(d.message), d.dismiss()))
-        page.click(approve)
-        page.wait_for_function(
-            "document.querySelector('button[data-action=approve][data-plane=plax]').disabled === false"
-        )
-        assert prompts and LOW_CONFIDENCE_QUALITY["reasons"][0] in prompts[0] and "Say why" in prompts[0]
-        assert f"at most {MAX_OVERRIDE_REASON} characters" in prompts[0]
+        # Approving is deliberate: the dialog repeats the rule, the marker and the expected view, and for a
+        # low-confidence registration the reasons, and asks why.
+        dialog = open_decision(page, "approve", "plax")
+        assert page.inner_text("#approve") == "Approve…" and "override" in page.get_attribute("#approve", "class")
+        assert LOW_CONFIDENCE_QUALITY["reasons"][0] in dialog and "Why approve anyway?" in dialog
+        assert f"at most {MAX_OVERRIDE_REASON} characters" in dialog
+        assert (plax()["rule"] or "—") in dialog, "the target's own rule"
+        assert marker_description("plax") in dialog and RULES["plax"].expected_view in dialog
+        assert page.is_disabled("#decision-confirm"), "no reason, no override"
+        # The plane's reference card: the schematic of the expected view and the marker on the chest.
+        assert page.locator("#decision-refcard figure.refcard[data-plane=plax] svg").count() == 2
+        assert "marker 10:30" in page.inner_text("#decision-refcard") and "cardiac convention" in dialog
+        # Cancelling approves nothing.
+        page.click("#decision-cancel")
+        page.wait_for_selector("#decision:not([open])", state="attached")
         time.sleep(1.0)
         assert plax()["state"] == "proposed"
         # A reason longer than the service takes is refused on the page, with the limit.
-        page.once("dialog", lambda d: d.accept("x" * (MAX_OVERRIDE_REASON + 1)))
-        page.click(approve)
-        page.wait_for_selector(".toast.error", timeout=15_000)
-        assert f"at most {MAX_OVERRIDE_REASON}" in page.inner_text(".toast.error")
+        open_decision(page, "approve", "plax")
+        page.fill("#decision-reason", "x" * (MAX_OVERRIDE_REASON + 1))
+        assert page.is_disabled("#decision-confirm")
+        assert f"at most {MAX_OVERRIDE_REASON}" in page.inner_text("#decision-count")
+        page.keyboard.press("Escape")
+        page.wait_for_selector("#decision:not([open])", state="attached")
         assert plax()["state"] == "proposed"
         # A reason approves it as an override, shown in the page's history.
-        page.once("dialog", lambda d: d.accept("landmarks checked by palpation"))
-        page.click(approve)
+        open_decision(page, "approve", "plax")
+        page.fill("#decision-reason", "landmarks checked by palpation")
+        page.click("#decision-confirm")
         page.wait_for_function(
             "window.pipg.targets.some(t => t.plane === 'plax' && t.state === 'approved' "
             "&& t.approval && t.approval.override)",
             timeout=15_000,
         )
+        page.click("#tab-history")
         page.wait_for_selector("#audit li[data-action=approve]", timeout=15_000)
         assert "OVERRIDE" in page.inner_text("#audit li[data-action=approve]")
-        # Each state's dot in the targets table has the 3D scene's colour for that state.
-        page.click("button[data-action=reject][data-plane=a4c]")
+        page.click("#tab-targets")
+        assert page.is_disabled("#approve[data-plane=plax]"), "an approved target is not approved twice"
+        # Rejecting asks why; the reason reaches the audit log.
+        dialog = open_decision(page, "reject", "a4c")
+        assert "Why reject it?" in dialog and page.is_disabled("#decision-confirm")
+        page.fill("#decision-reason", "apex not reachable: patient cannot turn")
+        page.click("#decision-confirm")
         page.wait_for_selector("#targets tr[data-plane=a4c][data-state=rejected]", timeout=15_000)
+        # Each state's dot in the targets table has the 3D scene's colour for that state.
         dots = page.evaluate(
             "Object.fromEntries([...document.querySelectorAll('#targets .state')].map(e => "
             "[e.className.split('state-')[1], getComputedStyle(e, '::before').backgroundColor]))"
@@ -252,6 +318,10 @@ def test_the_page_warns_of_a_low_confidence_registration_and_approves_only_with_
         assert (
             entry["details"]["client"] == "expert-page"
             and entry["details"]["override_reason"] == "landmarks checked by palpation"
+        )
+        rejection = next(e for e in audit if e["action"] == "reject")
+        assert (
+            rejection["plane"] == "a4c" and rejection["details"]["reason"] == "apex not reachable: patient cannot turn"
         )
         # The page called only documented endpoints, each with the expert's token as a bearer and its own name.
         documented = re.compile(
@@ -306,10 +376,28 @@ def test_the_page_with_a_wrong_token_or_session_shows_an_error_and_no_scene(tmp_
             time.sleep(1.5)  # nothing may follow the refusal
             assert page.get_attribute("#scene", "src") is None, "a refused page embeds no scene"
             assert [f.url for f in page.frames if f is not page.main_frame] in ([], ["about:blank"])
-            assert page.query_selector_all("button[data-action=approve], button[data-action=reject]") == []
+            assert page.is_hidden("#dashboard") and page.evaluate(VISIBLE_ACTIONS) == 0, "no dashboard, no action"
             assert scene_requests == [], scene_requests
             page.close()
         assert viewers == [], "no refused page reached the 3D console"
+        # A bookmarked or copied address (the token stripped) in a new tab: a sign-in state, not a dashboard.
+        page = browser.new_page()
+        page.goto(f"{srv.url}/?session={s['id']}")
+        page.wait_for_selector("#signin:not([hidden])", timeout=15_000)
+        assert "carries no token" in page.inner_text("#signin") and page.is_hidden("#dashboard")
+        assert page.evaluate(VISIBLE_ACTIONS) == 0 and page.get_attribute("#scene", "src") is None
+        assert page.input_value("#signin-session") == s["id"]
+        # Signing in there with the expert token opens the session (the scene through the service).
+        page.fill("#signin-token", s["expert_token"])
+        page.click("#signin-form button[type=submit]")
+        page.wait_for_function("document.getElementById('scene').src !== ''", timeout=15_000)
+        assert page.is_visible("#dashboard") and page.is_hidden("#signin") and s["expert_token"] not in page.url
+        page.close()
+        viewers.clear()
+        deadline = time.monotonic() + 15
+        while console.viser.get_clients():
+            assert time.monotonic() < deadline, "the signed-in page's viewer did not leave"
+            time.sleep(0.1)
         # The right token: the scene, through the service; only a ticket in its URL.
         page = browser.new_page()
         page.goto(f"{srv.url}/?session={s['id']}&token={s['expert_token']}")
@@ -361,6 +449,8 @@ def test_the_page_says_when_the_headset_is_lost(tmp_path, browser):
         page.wait_for_function(f"{status}.textContent.includes('connection lost')", timeout=10_000)
         assert "approvals are queued" in page.inner_text("#headset-status")
         assert "pill-lost" in page.get_attribute("#headset-status", "class")
+        page.wait_for_selector("#banner-headset:not([hidden])", timeout=5_000)
+        assert "Headset lost" in page.inner_text("#banner-headset") and "queued" in page.inner_text("#banner-headset")
         deadline = time.monotonic() + 15
         while not offers:
             assert time.monotonic() < deadline, "the page sent no WebRTC offer for the headset's videos"
@@ -393,20 +483,11 @@ def test_the_page_titles_its_targets_from_the_services_spec(tmp_path, rng, brows
     """
     from playwright.sync_api import Route
 
-    from backend.settings import Settings
     from pipeline.spec import PLANE_TITLES
-    from tests.backend.support import LiveServer, StoredResult, bearer, capture_zip, poll_until, write_result
 
-    srv = LiveServer(Settings(data_dir=tmp_path / "data"), register=StoredResult(write_result(tmp_path / "r"))).start()
+    reg = start_registered(tmp_path, rng)
+    srv, s, url, expert = reg.srv, reg.session, reg.url, reg.expert
     try:
-        s = httpx.post(f"{srv.url}/api/sessions").json()
-        expert = bearer(s["expert_token"])
-        upload = {**bearer(s["headset_token"]), "content-type": "application/zip"}
-        url = f"{srv.url}/api/sessions/{s['id']}"
-        httpx.post(f"{url}/captures", content=capture_zip(tmp_path, rng), headers=upload).raise_for_status()
-        job = httpx.post(f"{url}/registrations", headers=expert).json()
-        job_url = f"{srv.url}/api/jobs/{job['job_id']}"
-        poll_until(lambda: httpx.get(job_url, headers=expert).json()["state"] == "done", what="the registration job")
         planes = [t["plane"] for t in httpx.get(f"{url}/targets", headers=expert).json()["targets"]]
         assert "plax" in planes and len(planes) > 1
         spec_requests: list[str] = []
@@ -427,5 +508,187 @@ def test_the_page_titles_its_targets_from_the_services_spec(tmp_path, rng, brows
         page.close()
         assert spec_requests == [f"{srv.url}/api/spec"]
         assert shown == {p: "PLAX, as the service names it" if p == "plax" else PLANE_TITLES[p] for p in planes}
+    finally:
+        srv.stop()
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+@pytest.mark.skipif(
+    PAGE_MISSING is not None and not REQUIRED, reason=f"{PAGE_MISSING} (PIPG_REQUIRE_BROWSER=1 fails instead)"
+)
+def test_the_page_and_its_scene_follow_each_others_selection_and_the_page_approves_the_adjustment(
+    tmp_path, rng, demo, browser
+):
+    """One viewer, one page: a row selected on the page is selected and framed in that tab's scene (and in
+    no other tab's); a target selected in the scene is selected on the page; the pose adjusted in the
+    scene is what the page's Approve sends."""
+    from console.client import BackendClient
+    from console.server import ConsoleServer
+    from tests.backend.support import poll_until
+    from tests.console.browser_flow import open_decision, scene_frame
+
+    result = demo.console.client.download_result(demo.console.registration_id, tmp_path / "result")
+    reg = start_registered(tmp_path, rng, result)
+    srv, s, url, expert = reg.srv, reg.session, reg.url, reg.expert
+    console = None
+    try:
+        console = ConsoleServer(BackendClient(srv.url, s["id"], s["expert_token"]), port=0, poll_interval=0.3).start()
+        srv.app.state.scenes.register(s["id"], console.port)
+        poll_until(lambda: bool(console.targets), 60, "the console's registration")
+
+        def open_page():
+            page = browser.new_page()
+            page.set_viewport_size({"width": 1600, "height": 900})
+            page.goto(f"{url.replace('/api/sessions/', '/?session=')}&token={s['expert_token']}")
+            scene_frame(page, s["id"], 30)
+            page.wait_for_function("window.pipg.viewer && window.pipg.viewer.id", timeout=60_000)
+            viewer = console.viewer(page.evaluate("window.pipg.viewer.id"))
+            assert viewer is not None, "the page's viewer id names one of the console's viewers"
+            return page, viewer
+
+        page, viewer = open_page()
+        other_page, other = open_page()
+        assert viewer is not other
+        # The page selects: that tab's scene selects and frames it; the other tab's does not.
+        page.click("#targets tr[data-plane=psax]")
+        poll_until(lambda: viewer.scene.selected == "psax", 15, "the scene to follow the page")
+        framed = viewer.scene.target_camera_pose("psax")
+        poll_until(lambda: np.allclose(viewer.client.camera.look_at, framed.look_at, atol=1e-3), 15, "the framing")
+        assert other.scene.selected is None and other_page.evaluate("window.pipg.selected") is None
+        # The scene selects (a click on a probe calls this): the page follows.
+        viewer.gui.select("a4c")
+        page.wait_for_selector("#targets tr.selected[data-plane=a4c]", timeout=15_000)
+        assert page.inner_text("#target-title") == "Apical four-chamber"
+        assert "(2:00)" in page.inner_text("#target-marker")
+        # An adjustment in the scene: the page offers it, and approving sends that pose.
+        viewer.gui.adjust.value = True
+        g = viewer.gui.adjuster.T_world_skin.copy()
+        g[:3, 3] += 0.015 * g[:3, 0]
+        pose = viewer.gui.move_gizmo(g)
+        page.wait_for_function("document.getElementById('approve').textContent === 'Approve adjusted pose…'")
+        assert "moved 1.5 cm" in page.inner_text("#target-adjusted")
+        dialog = open_decision(page, "approve", "a4c")
+        assert "Approve the adjusted pose of a4c" in dialog and "adjusted in the 3D scene" in dialog
+        page.click("#decision-confirm")
+        poll_until(
+            lambda: (
+                next(t for t in httpx.get(f"{url}/targets", headers=expert).json()["targets"] if t["plane"] == "a4c")[
+                    "state"
+                ]
+                == "approved"
+            ),
+            15,
+            "a4c approved",
+        )
+        a4c = next(t for t in httpx.get(f"{url}/targets", headers=expert).json()["targets"] if t["plane"] == "a4c")
+        assert a4c["approval"]["adjusted"] is True
+        np.testing.assert_allclose(a4c["approval"]["T_world_probe"], pose, atol=1e-8)
+        # Once approved, the same pose is not offered again.
+        page.wait_for_function("document.getElementById('approve').disabled === true", timeout=15_000)
+        page.screenshot(path=str(REPO / "artifacts" / "console-linked-selection.png"))
+        page.close()
+        other_page.close()
+    finally:
+        if console is not None:
+            console.stop()
+        srv.stop()
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+@pytest.mark.skipif(
+    PAGE_MISSING is not None and not REQUIRED, reason=f"{PAGE_MISSING} (PIPG_REQUIRE_BROWSER=1 fails instead)"
+)
+def test_the_page_says_a_newer_capture_is_waiting_and_registers_it(tmp_path, rng, browser):
+    """After the headset uploads again, the targets shown are the previous capture's: the page says so
+    and offers to register the new capture; once registered, the warning goes."""
+    from tests.backend.support import capture_zip, poll_until
+
+    reg = start_registered(tmp_path, rng)
+    srv, s, url, expert, upload = reg.srv, reg.session, reg.url, reg.expert, reg.upload
+    try:
+        page = browser.new_page()
+        page.set_viewport_size({"width": 1280, "height": 720})
+        page.goto(f"{srv.url}/?session={s['id']}&token={s['expert_token']}")
+        page.wait_for_selector("#targets tr[data-plane=plax]", timeout=15_000)
+        assert page.is_hidden("#banner-newer")
+        second = httpx.post(f"{url}/captures", content=capture_zip(tmp_path / "2", rng), headers=upload)
+        second.raise_for_status()
+        page.wait_for_selector("#banner-newer:not([hidden])", timeout=15_000)
+        assert second.json()["capture_id"][:8] in page.inner_text("#banner-newer")
+        assert "previous capture" in page.inner_text("#banner-newer")
+        page.click("#register-newer")
+        poll_until(
+            lambda: any(
+                r["capture_id"] == second.json()["capture_id"]
+                for r in httpx.get(url, headers=expert).json()["registrations"]
+            ),
+            30,
+            "the new capture's registration",
+        )
+        page.wait_for_selector("#banner-newer", state="hidden", timeout=15_000)
+        page.close()
+    finally:
+        srv.stop()
+
+
+#: The page's main boxes, as the expert sees them: (left, top, right, bottom) in CSS pixels.
+BOXES = """Object.fromEntries(['scene', 'target-card'].concat(['fpv', 'ultrasound'].map(r => 'video-' + r))
+    .map(id => { const b = document.getElementById(id).getBoundingClientRect();
+                 return [id, [b.left, b.top, b.right, b.bottom]]; }))"""
+
+
+def _overlap(a, b) -> bool:
+    return min(a[2], b[2]) - max(a[0], b[0]) > 1 and min(a[3], b[3]) - max(a[1], b[1]) > 1
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+@pytest.mark.skipif(
+    PAGE_MISSING is not None and not REQUIRED, reason=f"{PAGE_MISSING} (PIPG_REQUIRE_BROWSER=1 fails instead)"
+)
+@pytest.mark.parametrize(("width", "height"), [(1600, 1000), (1280, 720), (1100, 720)])
+def test_every_part_of_the_page_is_reachable_on_a_real_screen(tmp_path, rng, browser, width, height):
+    """At a laptop's 1280 x 720, and below 1200 px where the columns stack: nothing lies over anything else,
+    the scene keeps most of the width, every target and the History can be reached, and a video enlarges."""
+
+    reg = start_registered(tmp_path, rng)
+    srv, s, url, expert = reg.srv, reg.session, reg.url, reg.expert
+    try:
+        planes = [t["plane"] for t in httpx.get(f"{url}/targets", headers=expert).json()["targets"]]
+        page = browser.new_page()
+        page.set_viewport_size({"width": width, "height": height})
+        page.goto(f"{srv.url}/?session={s['id']}&token={s['expert_token']}")
+        page.wait_for_selector(f"#targets tr[data-plane={planes[-1]}]", timeout=15_000)
+        boxes = page.evaluate(BOXES)
+        names = list(boxes)
+        for i, a in enumerate(names):
+            for b in names[i + 1 :]:
+                assert not _overlap(boxes[a], boxes[b]), f"{a} lies over {b} at {width}x{height}: {boxes}"
+        scene_width = boxes["scene"][2] - boxes["scene"][0]
+        assert scene_width >= (0.5 if width >= 1200 else 0.9) * width, f"the scene is {scene_width:.0f} px wide"
+        # Every target can be brought into view and selected; so can the History.
+        for plane in planes:
+            page.click(f"#targets tr[data-plane={plane}]")
+            row = page.evaluate(
+                f"(() => {{ const b = document.querySelector('#targets tr[data-plane={plane}]')"
+                ".getBoundingClientRect(); return [b.top, b.bottom]; })()"
+            )
+            assert 0 <= row[0] and row[1] <= height + 0.5, f"{plane}'s row is out of view: {row}"
+        assert page.evaluate("window.pipg.selected") == planes[-1]
+        page.click("#tab-history")
+        page.wait_for_selector("#audit li[data-action=registration_stored]", timeout=15_000)
+        page.click("#tab-targets")
+        # A video enlarges over the page, and Esc puts it back.
+        video_height = "document.getElementById('video-ultrasound').getBoundingClientRect().height"
+        before = page.evaluate(video_height)
+        page.click("button.enlarge[data-video=ultrasound]")
+        big = page.evaluate(video_height)
+        assert big >= 0.75 * height and big > before, f"the enlarged video is {big:.0f} px high"
+        page.keyboard.press("Escape")
+        assert page.evaluate(video_height) == pytest.approx(before, abs=1), "Esc puts it back"
+        page.screenshot(path=str(tmp_path / f"page-{width}x{height}.png"))
+        page.close()
     finally:
         srv.stop()

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -36,6 +39,18 @@ def test_state_colours_are_distinct_and_unknown_states_grey():
     assert len(set(states)) == 3
     assert palette.state_color("nonsense") == palette.UNLABELLED
     assert palette.hex_color((245, 166, 35)) == "#f5a623"
+
+
+def test_the_pages_legend_shows_the_scenes_colours():
+    """The legend over the scene (static/index.html) names the colours the scene draws with."""
+    page = (Path(__file__).resolve().parents[2] / "static" / "index.html").read_text()
+    legend = dict(
+        (name, colour) for colour, name in re.findall(r'<i style="background:(#[0-9a-f]{6})"></i>(\w+)', page)
+    )
+    expected = {**{s: palette.hex_color(palette.state_color(s)) for s in ("proposed", "approved", "rejected")}}
+    expected.update(bone=palette.hex_color(palette.BONE), cartilage=palette.hex_color(palette.CARTILAGE))
+    expected["marker"] = palette.hex_color(palette.MARKER)
+    assert legend == expected
 
 
 POSE = np.eye(4).tolist()

@@ -1,5 +1,6 @@
-"""The viser console and a low-confidence registration (issue 12): the panel warns, and approving
-needs an override with a reason, which the service records.
+"""The viser console and a low-confidence registration (issue 12): every viewer's panel warns, and
+approving needs an override with a reason, which the service records (the page asks for it:
+tests/console/test_browser.py).
 
 The registration is the demo patient's real result (downloaded from the shared demo) with a failed
 quality check written into its result.json, as the pipeline writes one; a second service stores it
@@ -10,7 +11,6 @@ from __future__ import annotations
 
 import html
 import json
-import time
 
 import httpx
 import pytest
@@ -20,6 +20,7 @@ from console.client import BackendClient, BackendError
 from console.server import ConsoleServer
 from console.state import LOW_CONFIDENCE_TITLE
 from tests.backend.support import LOW_CONFIDENCE_QUALITY, LiveServer, StoredResult, bearer, capture_zip, poll_until
+from tests.console.viewers import ViserTab
 
 pytestmark = pytest.mark.slow
 
@@ -54,7 +55,11 @@ def low(demo, tmp_path_factory):
         )
         console = ConsoleServer(BackendClient(srv.url, s["id"], s["expert_token"]), port=0, poll_interval=0.3).start()
         wait(
-            lambda: console.registration_id is not None and console.gui.quality.low_confidence, 120, "the registration"
+            lambda: (
+                console.registration_id is not None and console.quality is not None and console.quality.low_confidence
+            ),
+            120,
+            "the registration",
         )
         yield srv, s, console
     finally:
@@ -68,34 +73,28 @@ def _state(console: ConsoleServer, plane: str) -> str:
     return next(t.state for t in targets if t.plane == plane)
 
 
-def test_the_panel_warns_of_a_low_confidence_registration(low):
+def test_every_viewers_panel_warns_of_a_low_confidence_registration(low):
     _, _, console = low
-    gui = console.gui
-    assert gui.quality_banner.visible and LOW_CONFIDENCE_TITLE in gui.quality_banner.content
-    assert all(html.escape(reason) in gui.quality_banner.content for reason in LOW_CONFIDENCE_QUALITY["reasons"])
-    assert gui.override_reason.visible and gui.approve_btn.label == "Approve (override)"
-    assert gui.approve_adjusted_btn.label == "Approve adjusted pose (override)"
-    assert "LOW CONFIDENCE" in gui.registration_info.content
+    with ViserTab(console) as a, ViserTab(console) as b:
+        for gui in (a.viewer.gui, b.viewer.gui):
+            assert gui.quality.low_confidence
+            assert gui.quality_banner.visible and LOW_CONFIDENCE_TITLE in gui.quality_banner.content
+            assert all(html.escape(r) in gui.quality_banner.content for r in LOW_CONFIDENCE_QUALITY["reasons"])
+            assert "LOW CONFIDENCE" in gui.registration_info.content
 
 
 def test_the_demos_registration_shows_no_warning(demo):
     """The demo's synthetic patient is a good capture: its fit must pass, or every demo approval is an override."""
-    gui = demo.console.gui
-    assert gui.quality.ok, f"the demo patient's registration failed its quality check: {gui.quality.reasons}"
-    assert not gui.quality_banner.visible and not gui.override_reason.visible
-    assert gui.approve_btn.label == "Approve"
+    with ViserTab(demo.console) as tab:
+        gui = tab.viewer.gui
+        assert gui.quality.ok, f"the demo patient's registration failed its quality check: {gui.quality.reasons}"
+        assert not gui.quality_banner.visible
 
 
-def test_approving_without_a_reason_is_refused_by_the_panel_and_by_the_service(low):
+def test_approving_without_a_reason_is_refused_by_the_service(low):
     _, _, console = low
-    gui = console.gui
-    gui.plane.value = "plax"
-    gui.override_reason.value = "   "
-    gui.approve_btn.value = True  # a click: refused in the panel (a red notification), nothing sent
-    time.sleep(1.0)
-    assert _state(console, "plax") == "proposed"
     with pytest.raises(BackendError) as e:
-        console.approve("plax")
+        console.client.approve("plax", registration_id=console.registration_id)
     assert (
         e.value.status == 409
         and "override" in e.value.detail
@@ -106,14 +105,10 @@ def test_approving_without_a_reason_is_refused_by_the_panel_and_by_the_service(l
 
 def test_approving_with_a_reason_overrides_and_the_audit_log_says_why(low):
     _, _, console = low
-    gui = console.gui
-    gui.plane.value = "psax"
-    gui.override_reason.value = "landmarks checked by palpation"
-    gui.approve_btn.value = True
+    console.client.approve(
+        "psax", registration_id=console.registration_id, override_reason="landmarks checked by palpation"
+    )
     wait(lambda: _state(console, "psax") == "approved", what="psax approved")
     entry = next(e for e in console.client.audit() if e.action == "approve" and e.plane == "psax")
     assert entry.details["override"] is True and entry.details["override_reason"] == "landmarks checked by palpation"
-    assert (
-        entry.details["quality_reasons"] == LOW_CONFIDENCE_QUALITY["reasons"]
-        and entry.details["client"] == "viser-console"
-    )
+    assert entry.details["quality_reasons"] == LOW_CONFIDENCE_QUALITY["reasons"]

@@ -7,12 +7,21 @@ import pytest
 
 from console import palette
 from console.scene import (
+    LABEL_LIFT,
+    LABEL_SPREAD,
     LABELLED_LANDMARKS,
     LAYERS,
+    PROBE_LENGTH,
+    STATE_MARKS,
+    WINDOW_RADIUS,
     SessionScene,
+    dimmed,
+    label_anchors,
     line_group,
     polyline_segments,
     probe_segments,
+    sector_mesh,
+    windows,
 )
 from console.state import TargetState
 from pipeline.geometry import matrix_to_wxyz
@@ -47,7 +56,74 @@ def test_the_probe_model_points_its_beam_along_z_and_its_marker_along_y():
     assert (sector[..., 2] >= 0).all(), "and in front of the face (into the patient)"
 
 
+def test_the_imaging_sector_is_a_filled_fan_in_the_probe_plane():
+    vertices, faces = sector_mesh()
+    assert np.allclose(vertices[:, 0], 0) and (vertices[:, 2] >= 0).all()
+    assert faces.min() == 0 and faces.max() == len(vertices) - 1 and (faces[:, 0] == 0).all()
+
+
+def _probe(at, beam, marker=(0.0, 1.0, 0.0)) -> np.ndarray:
+    z = np.asarray(beam, float) / np.linalg.norm(beam)
+    y = np.asarray(marker, float) - (np.asarray(marker, float) @ z) * z
+    y /= np.linalg.norm(y)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([np.cross(y, z), y, z])
+    T[:3, 3] = at
+    return T
+
+
+def test_probes_at_one_window_get_labels_apart_and_off_the_probes():
+    """PLAX and PSAX share a site (the same position, the marker turned 90°): their labels must not sit
+    on each other or on a probe, or "plax ✓" over "psax ✗" reads as one garbled label."""
+    down = (0.0, 0.0, -1.0)  # a supine chest: beams point down, the skin's outside is +z
+    poses = {
+        "plax": _probe((0.0, 0.0, 0.0), down),
+        "psax": _probe((0.0, 0.0, 0.0), down, marker=(1.0, 0.0, 0.0)),
+        "a4c": _probe((0.10, -0.05, 0.0), down),
+        "lung_l_ant_upper": _probe((0.10, 0.10, 0.0), down),
+        "near": _probe((0.10 + 0.8 * WINDOW_RADIUS, 0.10, 0.0), down),
+    }
+    assert windows(poses) == [["plax", "psax"], ["a4c"], ["lung_l_ant_upper", "near"]]
+    left = np.array([1.0, 0.0, 0.0])
+    anchors = label_anchors(poses, across=left)
+    for plane, a in anchors.items():
+        T = poses[plane]
+        assert (a - T[:3, 3]) @ -T[:3, 2] == pytest.approx(LABEL_LIFT), "out from the skin beyond the probe"
+        assert LABEL_LIFT > PROBE_LENGTH
+    gap = anchors["psax"] - anchors["plax"]
+    assert np.linalg.norm(gap) >= 0.04 and abs(gap @ left) == pytest.approx(np.linalg.norm(gap)), "side by side"
+    np.testing.assert_allclose(anchors["a4c"][:2], poses["a4c"][:3, 3][:2]), "a probe alone: right over it"
+    labels = np.array(list(anchors.values()))
+    d = np.linalg.norm(labels[:, None] - labels[None], axis=-1) + np.eye(len(labels))
+    assert d.min() >= 0.04, "no two labels on each other"
+
+
+def test_dimming_moves_a_colour_toward_white():
+    assert dimmed((0, 0, 0), 0.5) == (128, 128, 128) and dimmed((255, 255, 255)) == (255, 255, 255)
+    r, g, b = dimmed(palette.STATE_COLORS["approved"])
+    assert min(r, g, b) > min(palette.STATE_COLORS["approved"])
+
+
+def test_bone_stands_out_against_the_skin():
+    """The clavicles, ribs and spine are seen through the translucent skin-coloured body: each of their
+    colours differs from the body's by a luminance ratio of at least 3 (WCAG's floor for graphics)."""
+
+    def luminance(rgb) -> float:
+        c = np.asarray(rgb, float) / 255
+        c = np.where(c <= 0.03928, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+        return float(c @ [0.2126, 0.7152, 0.0722])
+
+    body = luminance(palette.BODY)
+    for color in (palette.BONE, palette.CARTILAGE, palette.SPINE):
+        assert (body + 0.05) / (luminance(color) + 0.05) >= 3.0, color
+
+
 def _color(handle) -> tuple[int, ...]:
+    """A node's colour; a line-segments node's only colour (all its points alike)."""
+    if hasattr(handle, "colors"):
+        colors = np.unique(np.asarray(handle.colors).reshape(-1, 3), axis=0)
+        assert len(colors) == 1, "one colour per line node"
+        return tuple(int(c) for c in colors[0])
     return tuple(int(c) for c in handle.color)
 
 
@@ -69,6 +145,7 @@ def test_a_capture_alone_shows_points_cameras_and_priors(viser_server, registrat
     assert frustum.aspect == pytest.approx(cam.width / cam.height)
     assert frustum.fov == pytest.approx(2 * np.arctan2(cam.height / 2, cam.K[1, 1]))
     assert scene.layer_visible("priors") is False and scene.handle("/capture/priors").visible is False
+    assert scene.layer_visible("pointcloud") is True, "before a registration the points are all there is to see"
 
 
 @pytest.mark.slow
@@ -104,8 +181,17 @@ def test_a_registration_shows_body_skeleton_landmarks_and_one_probe_per_target(v
         q = np.asarray(frame.wxyz)
         assert abs(q @ matrix_to_wxyz(t.T_world_probe[:3, :3])) == pytest.approx(1.0, abs=1e-6)
         assert _color(scene.handle(f"/targets/{t.plane}/transducer")) == palette.STATE_COLORS["proposed"]
-        for part in ("beam", "marker", "marker_tip", "label"):
+        for part in ("beam", "marker", "marker_tip", "label", "badge", "leader"):
             assert f"/targets/{t.plane}/{part}" in nodes
+    # Every label is apart from every other, and out over the skin beyond its probe.
+    labels = []
+    for t in result.targets:
+        at = np.asarray(scene.handle(f"/targets/{t.plane}/label").position, float)
+        labels.append(t.T_world_probe[:3, :3] @ at + t.T_world_probe[:3, 3])
+        assert -at[2] > PROBE_LENGTH, f"{t.plane}: the label lies beyond the probe's back end"
+    labels = np.array(labels)
+    gaps = np.linalg.norm(labels[:, None] - labels[None], axis=-1) + np.eye(len(labels))
+    assert gaps.min() >= LABEL_SPREAD - 1e-3, f"two labels {gaps.min() * 100:.1f} cm apart"
     # Points: the labelled ones in part colours, the others (bed, room) apart and hidden by default.
     labels = result.point_labels
     body_pts = scene.handle("/capture/pointcloud/points")
@@ -141,11 +227,23 @@ def test_target_states_colour_and_place_the_probes(viser_server, registration):
     np.testing.assert_allclose(scene.handle(f"/targets/{a.plane}").position, moved[:3, 3]), "drawn at the approved pose"
     assert "adjusted" in scene.handle(f"/targets/{a.plane}/label").text
     assert not any(n.startswith(f"/targets/{t.plane}") for t in rest for n in scene.nodes()), "unlisted planes go"
+    for t, state in ((a, "approved"), (b, "rejected"), (c, "proposed")):
+        assert _color(scene.handle(f"/targets/{t.plane}/beam")) == palette.STATE_COLORS[state], "beam in its state"
+        assert _color(scene.handle(f"/targets/{t.plane}/badge")) == palette.STATE_COLORS[state]
+        assert scene.handle(f"/targets/{t.plane}/label").text.startswith(f"{t.plane} {STATE_MARKS[state]}")
+    assert "/targets/" + c.plane + "/sector" not in scene.nodes(), "no sector before a selection"
     scene.select(c.plane)
     assert scene.handle(f"/targets/{c.plane}/label").text.startswith("▶")
     assert len(scene.handle(f"/targets/{c.plane}/beam").points) > len(scene.handle(f"/targets/{b.plane}/beam").points)
+    assert {n for n in scene.nodes() if n.endswith("/sector")} == {f"/targets/{c.plane}/sector"}
+    assert _color(scene.handle(f"/targets/{c.plane}/transducer")) == palette.STATE_COLORS["proposed"], "in focus"
+    assert _color(scene.handle(f"/targets/{a.plane}/transducer")) == dimmed(palette.STATE_COLORS["approved"])
+    assert scene.handle(f"/targets/{a.plane}/transducer").opacity < 1, "the others dimmed"
     scene.select(b.plane)
     assert not scene.handle(f"/targets/{c.plane}/label").text.startswith("▶")
+    assert f"/targets/{c.plane}/sector" not in scene.nodes()
+    scene.select(None)
+    assert _color(scene.handle(f"/targets/{a.plane}/transducer")) == palette.STATE_COLORS["approved"], "none dimmed"
 
 
 @pytest.mark.slow
@@ -164,7 +262,13 @@ def test_layers_toggle_and_the_camera_looks_at_the_chest(viser_server, registrat
     assert np.linalg.norm(pose.look_at - sk.landmarks["thorax_centre"]) < 0.1
     assert pose.position[2] > pose.look_at[2] + 0.3, "from above"
     assert 0.5 < np.linalg.norm(pose.position - pose.look_at) < 1.5
-    t = result.targets[0]
-    close = scene.target_camera_pose(t.plane)
-    np.testing.assert_allclose(close.look_at, t.position)
-    assert (close.position - t.position) @ t.T_world_probe[:3, 2] < 0, "from outside the patient"
+    for t in result.targets:
+        close = scene.target_camera_pose(t.plane)
+        T = t.T_world_probe
+        view = close.look_at - close.position
+        view /= np.linalg.norm(view)
+        assert abs(view @ T[:3, 0]) > np.cos(np.deg2rad(30)), f"{t.plane}: the imaging sector seen face-on"
+        assert np.linalg.norm(close.look_at - t.position) < 0.06, "at the sector, just under the probe"
+        assert (close.position - t.position) @ T[:3, 2] < 0, "from outside the patient"
+        centre = result.body.vertices.mean(axis=0)
+        assert np.linalg.norm(close.position - centre) > np.linalg.norm(close.look_at - centre), "not through the body"

@@ -19,6 +19,7 @@ from pipeline.guidance import (
     PLANES,
     RULES,
     GuidanceError,
+    marker_clock,
     place_probes,
     planes_for,
     rule_landmarks,
@@ -134,6 +135,24 @@ def test_beam_and_marker_follow_each_rule(scenes, posture):
         # Marker: the aim projected onto the probe face.
         m = aim_direction(rule.marker_toward, sk, p)
         assert angle(t.marker, tangential(m, t.beam)) < 0.5 * DEG, plane
+
+
+@pytest.mark.parametrize("posture", POSTURES)
+def test_the_placed_marker_points_where_the_console_says(scenes, posture):
+    """The clock position an expert reads before approving (marker_clock) is where the placed probe's
+    marker points on the chest: its +y in the thorax frame (x left, y cranial, z anterior), seen from in front."""
+    _, _, sk, targets = scenes[posture]
+    for plane, t in targets.items():
+        m = sk.T_world_thorax[:3, :3].T @ t.marker
+        placed_hours = (np.degrees(np.arctan2(m[0], m[1])) / 30.0) % 12
+        h, mm = (int(x) for x in marker_clock(plane).split(":"))
+        off = abs((placed_hours - (h % 12 + mm / 60.0) + 6.0) % 12 - 6.0)
+        # A probe that faces the chest from in front reads within half an hour; one on the side of the chest
+        # or laid nearly flat (SC4C) is seen obliquely from in front, so its reading may drift further.
+        frontal = -(sk.T_world_thorax[:3, :3].T @ t.beam)[2] > np.cos(np.deg2rad(40.0))
+        assert off <= (0.5 if frontal else 1.5), (
+            f"{posture} {plane}: placed at {placed_hours:.2f} h, said {marker_clock(plane)}"
+        )
 
 
 @pytest.mark.parametrize("posture", POSTURES)

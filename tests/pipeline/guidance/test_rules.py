@@ -18,9 +18,12 @@ from pipeline.guidance import (
     Aim,
     GuidanceError,
     ScanPlaneRule,
+    marker_clock,
+    marker_description,
     not_offered,
     planes_for,
 )
+from pipeline.guidance.rules import clock_position
 from pipeline.postures import POSTURES as SHARED_POSTURES
 
 DOCS = Path(__file__).resolve().parents[3] / "docs"
@@ -181,6 +184,7 @@ def test_malformed_rules_are_refused():
         description="d",
         source="s",
         postures=POSTURES,
+        expected_view="the heart",
     )
     ScanPlaneRule(landmarks=base.landmarks, **kw)  # well formed
     with pytest.raises(GuidanceError, match="weights"):
@@ -203,6 +207,34 @@ def test_malformed_rules_are_refused():
         ScanPlaneRule(landmarks=base.landmarks, **{**kw, "postures": ("supine",)}, not_offered=blank)
     with pytest.raises(GuidanceError, match="exactly one"):
         Aim(landmark="pmi", direction=(1.0, 0.0, 0.0))
+    with pytest.raises(GuidanceError, match="expected_view"):
+        ScanPlaneRule(landmarks=base.landmarks, **{**kw, "expected_view": " "})
+
+
+_CLOCK_IN_WORDS = re.compile(r"\((\d{1,2}):(\d\d)\)|\((\d{1,2}) o'clock\)")
+
+
+@pytest.mark.parametrize("plane", PLANES)
+def test_the_marker_reads_the_same_in_words_and_on_the_clock(plane):
+    """What the approval dialog says of the marker (marker_description) names the clock position the
+    rule's own description gives, where it gives one, and "cephalad" exactly for 12 o'clock."""
+    clock = marker_clock(plane)
+    words = marker_description(plane)
+    assert words.endswith(f"({clock})") and len(words) > len(clock) + 3
+    given = _CLOCK_IN_WORDS.search(RULES[plane].description)
+    if given is not None:
+        h, m = (given.group(1), given.group(2)) if given.group(1) else (given.group(3), "00")
+        assert clock == f"{int(h)}:{m}", RULES[plane].description
+    assert ("cephalad" in words) == (clock == "12:00")
+    assert ("marker cephalad" in RULES[plane].description) == (clock == "12:00")
+
+
+def test_clock_positions_wrap_at_twelve():
+    assert clock_position(0.0) == clock_position(12.0) == "12:00"
+    assert clock_position(10.5 + 3.0) == "1:30", "PLAX's 10:30 turned 90° clockwise"
+    assert clock_position(-1.5) == "10:30"
+    with pytest.raises(GuidanceError, match="unknown scan plane"):
+        marker_clock("plx")
 
 
 def test_docs_carry_the_current_rule_table():
