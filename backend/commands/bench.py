@@ -38,9 +38,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "suite",
         nargs="?",
-        choices=("synthetic", "real"),
+        choices=("synthetic", "real", "tracking"),
         default="synthetic",
-        help="synthetic: the simulated cohort (default); real: SegFit's EgoBody development scans (--data)",
+        help=(
+            "synthetic: the simulated cohort (default); real: SegFit's EgoBody development scans (--data); "
+            "tracking: the probe's marker rig in simulated first-person frames (--n frames per distance)"
+        ),
     )
     p.add_argument("--data", default=None, help="real: SegFit's example/egobody folder (default $PIPG_REAL_DATA)")
     p.add_argument(
@@ -268,6 +271,8 @@ def _throttled(callback, interval_s: float = 0.25):
 def run(args: argparse.Namespace) -> int:
     if args.suite == "real":
         return run_real(args)
+    if args.suite == "tracking":
+        return run_tracking(args)
     import time
 
     from backend.commands.progress_bar import ProgressBar
@@ -293,6 +298,27 @@ def run(args: argparse.Namespace) -> int:
     failed = sum(1 for f in summary.failures)
     print(f"{n_cases} cases in {time.perf_counter() - t0:.0f} s; {failed} failed run(s) (listed in the report)")
     print(f"wrote {files.markdown}, {files.json} and {len(files.figures)} figures in {files.directory}/ (SIMULATION)")
+    return 0
+
+
+def run_tracking(args: argparse.Namespace) -> int:
+    """The probe-tracking benchmark (see :mod:`pipeline.benchmark.tracking`), SIMULATION."""
+    from pathlib import Path
+
+    from backend.commands.progress_bar import ProgressBar
+    from pipeline.benchmark import check_output_dir
+    from pipeline.benchmark.tracking import TrackingBenchConfig, run_tracking_bench, write_tracking_report
+
+    out = check_output_dir(args.out, args.overwrite)
+    frames = args.n if args.n is not None else (10 if args.quick else 40)
+    config = TrackingBenchConfig(frames_per_distance=frames, track_frames=30 if args.quick else 90, seed=args.seed)
+    print(f"SIMULATION tracking benchmark: {frames} frames per distance, {len(config.distances)} distances")
+    with ProgressBar("tracking") as bar:
+        report = run_tracking_bench(config, progress=_throttled(bar))
+    md = write_tracking_report(report, Path(out))
+    print()
+    print(md.read_text(encoding="utf-8"))
+    print(f"wrote {md} and {Path(out) / 'report.json'} (SIMULATION)")
     return 0
 
 

@@ -269,6 +269,11 @@ def test_the_page_warns_of_a_low_confidence_registration_and_approves_only_with_
         # The plane's reference card: the schematic of the expected view and the marker on the chest.
         assert page.locator("#decision-refcard figure.refcard[data-plane=plax] svg").count() == 2
         assert "marker 10:30" in page.inner_text("#decision-refcard") and "cardiac convention" in dialog
+        cards = page.evaluate(
+            "Object.fromEntries(Object.values(planeSpecs).map(p => [p.plane, "
+            "(window.pipgReferenceCard(p.plane, p.marker).match(/<svg/g) || []).length]))"
+        )
+        assert cards == {p: 2 for p in RULES}, "every plane has its reference card: the view and the marker"
         # Cancelling approves nothing.
         page.click("#decision-cancel")
         page.wait_for_selector("#decision:not([open])", state="attached")

@@ -189,6 +189,8 @@ def test_a_registration_shows_body_skeleton_landmarks_and_one_probe_per_target(v
         at = np.asarray(scene.handle(f"/targets/{t.plane}/label").position, float)
         labels.append(t.T_world_probe[:3, :3] @ at + t.T_world_probe[:3, 3])
         assert -at[2] > PROBE_LENGTH, f"{t.plane}: the label lies beyond the probe's back end"
+        label = scene.handle(f"/targets/{t.plane}/label")
+        assert label.depth_test and label.font_screen_scale >= 1.3, "hidden behind the body, and legible"
     labels = np.array(labels)
     gaps = np.linalg.norm(labels[:, None] - labels[None], axis=-1) + np.eye(len(labels))
     assert gaps.min() >= LABEL_SPREAD - 1e-3, f"two labels {gaps.min() * 100:.1f} cm apart"
