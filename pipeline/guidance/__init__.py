@@ -9,6 +9,7 @@ rotation error.
 """
 
 from pipeline.guidance import metrics
+from pipeline.guidance.live import LiveError, OnTarget, live_error
 from pipeline.guidance.metrics import (
     PoseErrors,
     pose_errors,
@@ -40,6 +41,8 @@ from pipeline.guidance.rules import (
 __all__ = [
     "AVAILABILITY_PRESETS",
     "Aim",
+    "LiveError",
+    "OnTarget",
     "DEFAULT_PRESET",
     "GuidanceError",
     "PLANES",
@@ -49,6 +52,7 @@ __all__ = [
     "ProbeTarget",
     "RULES",
     "ScanPlaneRule",
+    "live_error",
     "marker_clock",
     "marker_description",
     "metrics",
