@@ -34,7 +34,7 @@ import numpy as np
 
 from console import palette
 from console.adjust import SkinAdjuster, displacement
-from console.scene import LAYERS, SessionScene
+from console.scene import LAYERS, ScreenCamera, SessionScene
 from console.state import (
     LOW_CONFIDENCE_TITLE,
     ConsoleError,
@@ -158,6 +158,23 @@ class SessionGui:
         self.adjust.on_update(lambda _e: self._on_adjust_toggle())
         self.reset_adjust_btn.on_click(lambda _e: self._reset_adjustment())
         scene.on_target_click(self.select)
+        self._relayout_timer: threading.Timer | None = None
+        client.camera.on_update(lambda _camera: self._camera_moved())
+
+    def _camera_moved(self) -> None:
+        """Lay the labels out again for this viewer's new view, once the camera has rested for 0.25 s (viser
+        reports every frame of a drag)."""
+        with self._lock:
+            if self._relayout_timer is not None:
+                self._relayout_timer.cancel()
+            self._relayout_timer = threading.Timer(0.25, self._relayout_labels)
+            self._relayout_timer.daemon = True
+            self._relayout_timer.start()
+
+    def _relayout_labels(self) -> None:
+        camera = self.client.camera
+        if camera.image_width > 0 and camera.image_height > 0:
+            self.scene.set_camera(ScreenCamera.of(camera))
 
     # ------------------------------------------------------------------ the page's link
 

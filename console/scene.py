@@ -44,7 +44,7 @@ from console import palette
 from console.state import TargetState
 from pipeline.anatomy import LINES, ThoracicSkeleton
 from pipeline.capture import Capture
-from pipeline.geometry import invert_transform, matrix_to_wxyz, transform_points
+from pipeline.geometry import invert_transform, matrix_to_wxyz, transform_points, wxyz_to_matrix
 from pipeline.registration import RegistrationResult
 from pipeline.spec import MAX_ADJUSTMENT_M
 
@@ -259,6 +259,90 @@ def _spread(anchors: dict[str, np.ndarray], outward: Mapping[str, np.ndarray]) -
     return anchors
 
 
+@dataclass(frozen=True)
+class ScreenCamera:
+    """A viewer's camera as viser reports it: ``T_world_camera`` (OpenCV: x right, y down, z forward),
+    the vertical field of view (rad) and the canvas size (px)."""
+
+    T_world_camera: np.ndarray
+    fov: float
+    width: int
+    height: int
+
+    @staticmethod
+    def of(camera: viser.CameraHandle) -> ScreenCamera:
+        T = np.eye(4)
+        T[:3, :3] = wxyz_to_matrix(np.asarray(camera.wxyz, float))
+        T[:3, 3] = np.asarray(camera.position, float)
+        return ScreenCamera(T, float(camera.fov), int(camera.image_width), int(camera.image_height))
+
+    @property
+    def focal_px(self) -> float:
+        return 0.5 * self.height / np.tan(0.5 * self.fov)
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """((N,2) pixels, (N,) depths) of (N,3) points in W."""
+        c = transform_points(invert_transform(self.T_world_camera), np.asarray(points, float).reshape(-1, 3))
+        z = c[:, 2]
+        f = self.focal_px
+        uv = np.stack(
+            [f * c[:, 0] / np.maximum(z, 1e-6) + self.width / 2, f * c[:, 1] / np.maximum(z, 1e-6) + self.height / 2],
+            axis=1,
+        )
+        return uv, z
+
+
+#: A target label's box on screen: about 0.6 of the font's height per character, the font's height and a
+#: little. Estimated, since the browser lays the text out; generous, so that boxes part a little early.
+LABEL_FONT_PX = 13.0
+LABEL_CHAR_PX = 0.62 * LABEL_FONT_PX
+
+
+def declutter(
+    anchors: Mapping[str, np.ndarray], texts: Mapping[str, str], camera: ScreenCamera
+) -> dict[str, np.ndarray]:
+    """The labels moved apart on one viewer's screen: each label's box (its text's estimated size, drawn
+    above its anchor) pushed away from every box it overlaps, in pixels, and each anchor moved parallel to
+    the screen at its own depth, so that the badge stays near its probe. Anchors behind the camera stay.
+
+    Hand-written: a few rounds of pairwise repulsion between axis-aligned boxes; no library here lays
+    out labels of a 3D scene.
+    """
+    planes = [p for p in anchors]
+    if not planes:
+        return {}
+    pts = np.array([anchors[p] for p in planes], float)
+    uv, z = camera.project(pts)
+    size = np.array([[max(3, len(texts.get(p, p))) * LABEL_CHAR_PX + 6, LABEL_FONT_PX + 6] for p in planes])
+    centre = uv - np.stack([np.zeros(len(planes)), 0.5 * size[:, 1]], axis=1)  # the text sits above its anchor
+    moved = centre.copy()
+    front = z > 0.05
+    for _ in range(60):
+        pushed = False
+        for i in range(len(planes)):
+            for j in range(i + 1, len(planes)):
+                if not (front[i] and front[j]):
+                    continue
+                gap = moved[j] - moved[i]
+                overlap = 0.5 * (size[i] + size[j]) - np.abs(gap)
+                if (overlap <= 0).any():
+                    continue
+                axis = int(np.argmin(overlap / (0.5 * (size[i] + size[j]))))  # part them along the cheaper axis
+                sign = 1.0 if gap[axis] > 0 or (gap[axis] == 0 and i < j) else -1.0
+                step = 0.5 * overlap[axis] + 0.5
+                moved[i, axis] -= sign * step
+                moved[j, axis] += sign * step
+                pushed = True
+        if not pushed:
+            break
+    R = camera.T_world_camera[:3, :3]
+    out = {}
+    for k, p in enumerate(planes):
+        d_px = moved[k] - centre[k]
+        out[p] = pts[k] + (z[k] / camera.focal_px) * (d_px[0] * R[:, 0] + d_px[1] * R[:, 1]) if front[k] else pts[k]
+    return out
+
+
 def thumbnail(image: np.ndarray, width: int = THUMBNAIL_WIDTH) -> np.ndarray:
     """A downscaled copy (aspect kept) of an (H,W,3) uint8 image, for a frustum."""
     h, w = image.shape[:2]
@@ -305,7 +389,9 @@ class SessionScene:
         self._nodes: dict[str, tuple[str, viser.SceneNodeHandle]] = {}
         self._point_idx: np.ndarray | None = None
         self._click_cb: Callable[[str], None] | None = None
-        self._anchors: dict[str, np.ndarray] = {}
+        self._anchors: dict[str, np.ndarray] = {}  # where each label goes (label_anchors), in W
+        self._shown: dict[str, np.ndarray] = {}  # where it is drawn: moved apart on this viewer's screen
+        self._camera: ScreenCamera | None = None
         self._layers = {k: v[1] for k, v in LAYERS.items()}
         self._layers_chosen: set[str] = set()  # layers the viewer has set: the defaults leave them alone
         for root, visible in LAYERS.values():
@@ -618,6 +704,7 @@ class SessionScene:
                     self._draw_target(self.targets[plane])
             for plane in [p for p in self._anchors if p not in self.targets]:
                 del self._anchors[plane]
+            self._relayout()
 
     def _across(self) -> np.ndarray | None:
         """The patient's left (from the fitted thorax), along which a window's labels are spread."""
@@ -633,9 +720,51 @@ class SessionScene:
         if dim:
             color, opacity = dimmed(color), DIMMED_OPACITY
         self._draw_probe(
-            root, t.pose, color, self._label(t), opacity=opacity, sector=selected, anchor=self._anchors.get(t.plane)
+            root,
+            t.pose,
+            color,
+            self._label(t),
+            opacity=opacity,
+            sector=selected,
+            anchor=self._shown.get(t.plane, self._anchors.get(t.plane)),
         )
         self._attach_click(t.plane)
+
+    def set_camera(self, camera: ScreenCamera) -> None:
+        """This viewer's camera moved: lay its target labels out again so that none overlaps on its screen."""
+        with self._lock:
+            self._camera = camera
+            self._relayout()
+
+    def _relayout(self) -> None:
+        if self._camera is None or not self._anchors:
+            self._shown = dict(self._anchors)
+            return
+        texts = {p: self._label(t) for p, t in self.targets.items() if p in self._anchors}
+        shown = declutter({p: self._anchors[p] for p in texts}, texts, self._camera)
+        for plane, at in shown.items():
+            if plane in self._shown and np.linalg.norm(self._shown[plane] - at) < 1e-4:
+                continue
+            self._shown[plane] = at
+            self._move_label(plane, at)
+
+    def _move_label(self, plane: str, at_world: np.ndarray) -> None:
+        """Move a drawn label, its badge and its leader to ``at_world`` (W)."""
+        t = self.targets.get(plane)
+        root = f"/targets/{plane}"
+        if t is None or f"{root}/label" not in self._nodes:
+            return
+        at = transform_points(invert_transform(np.asarray(t.pose, float)), at_world[None])[0]
+        tail = np.array([0.0, 0.0, -PROBE_LENGTH])
+        self._nodes[f"{root}/label"][1].position = at
+        self._nodes[f"{root}/badge"][1].position = at
+        leader = cast("viser.LineSegmentsHandle", self._nodes[f"{root}/leader"][1])
+        leader.points = np.array([[tail, at]], np.float32)
+
+    def label_position(self, plane: str) -> np.ndarray:
+        """(3,) where a target's label is drawn, in W."""
+        with self._lock:
+            return np.asarray(self._shown.get(plane, self._anchors[plane]), float).copy()
 
     def _label(self, t: TargetState) -> str:
         # Short: the state is the badge's colour and the mark; the state's word and the rule are in the panel.

@@ -7,6 +7,8 @@ import pytest
 
 from console import palette
 from console.scene import (
+    LABEL_CHAR_PX,
+    LABEL_FONT_PX,
     LABEL_LIFT,
     LABEL_SPREAD,
     LABELLED_LANDMARKS,
@@ -14,7 +16,9 @@ from console.scene import (
     PROBE_LENGTH,
     STATE_MARKS,
     WINDOW_RADIUS,
+    ScreenCamera,
     SessionScene,
+    declutter,
     dimmed,
     label_anchors,
     line_group,
@@ -96,6 +100,54 @@ def test_probes_at_one_window_get_labels_apart_and_off_the_probes():
     labels = np.array(list(anchors.values()))
     d = np.linalg.norm(labels[:, None] - labels[None], axis=-1) + np.eye(len(labels))
     assert d.min() >= 0.04, "no two labels on each other"
+
+
+def _camera(eye, look, width=1280, height=720, fov_deg=50.0) -> ScreenCamera:
+    """A viser-style camera (OpenCV axes: z forward, y down) at ``eye`` looking at ``look``, +z up."""
+    z = np.asarray(look, float) - np.asarray(eye, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, y, z])
+    T[:3, 3] = eye
+    return ScreenCamera(T, np.deg2rad(fov_deg), width, height)
+
+
+def _boxes(anchors, texts, camera):
+    uv, _ = camera.project(np.array([anchors[p] for p in anchors]))
+    out = {}
+    for p, (u, v) in zip(anchors, uv, strict=True):
+        w, h = max(3, len(texts[p])) * LABEL_CHAR_PX + 6, LABEL_FONT_PX + 6
+        out[p] = (u - w / 2, v - h, u + w / 2, v)
+    return out
+
+
+def _overlaps(boxes) -> list[tuple[str, str]]:
+    names = list(boxes)
+    return [
+        (a, b)
+        for i, a in enumerate(names)
+        for b in names[i + 1 :]
+        if min(boxes[a][2], boxes[b][2]) - max(boxes[a][0], boxes[b][0]) > 0.5
+        and min(boxes[a][3], boxes[b][3]) - max(boxes[a][1], boxes[b][1]) > 0.5
+    ]
+
+
+def test_labels_that_meet_on_a_viewers_screen_are_moved_apart_there():
+    """Two labels 6 cm apart in depth along the view line land on one spot of the screen: the viewer's
+    layout parts them, each moved parallel to the screen at its own depth; a label alone stays."""
+    camera = _camera([0.0, -1.0, 0.5], [0.0, 0.0, 0.5])
+    anchors = {"plax": np.array([0.0, 0.0, 0.5]), "psax": np.array([0.0, 0.06, 0.5]), "ssn": np.array([0.3, 0.0, 0.5])}
+    texts = {"plax": "plax ?", "psax": "psax ?", "ssn": "ssn ?"}
+    assert _overlaps(_boxes(anchors, texts, camera)) == [("plax", "psax")]
+    shown = declutter(anchors, texts, camera)
+    assert _overlaps(_boxes(shown, texts, camera)) == []
+    np.testing.assert_allclose(shown["ssn"], anchors["ssn"]), "a label alone stays where it was"
+    _, z0 = camera.project(np.array(list(anchors.values())))
+    _, z1 = camera.project(np.array(list(shown.values())))
+    np.testing.assert_allclose(z1, z0, atol=1e-9), "moved parallel to the screen"
 
 
 def test_dimming_moves_a_colour_toward_white():
@@ -194,6 +246,16 @@ def test_a_registration_shows_body_skeleton_landmarks_and_one_probe_per_target(v
     labels = np.array(labels)
     gaps = np.linalg.norm(labels[:, None] - labels[None], axis=-1) + np.eye(len(labels))
     assert gaps.min() >= LABEL_SPREAD - 1e-3, f"two labels {gaps.min() * 100:.1f} cm apart"
+    # Seen from the first view, no two labels overlap on the viewer's screen once it has laid them out.
+    view = scene.camera_pose()
+    camera = _camera(view.position, view.look_at)
+    scene.set_camera(camera)
+    shown = {t.plane: scene.label_position(t.plane) for t in result.targets}
+    texts = {t.plane: scene.handle(f"/targets/{t.plane}/label").text for t in result.targets}
+    assert _overlaps(_boxes(shown, texts, camera)) == []
+    for t in result.targets:  # the drawn label is where the layout put it
+        at = np.asarray(scene.handle(f"/targets/{t.plane}/label").position, float)
+        np.testing.assert_allclose(t.T_world_probe[:3, :3] @ at + t.T_world_probe[:3, 3], shown[t.plane], atol=1e-6)
     # Points: the labelled ones in part colours, the others (bed, room) apart and hidden by default.
     labels = result.point_labels
     body_pts = scene.handle("/capture/pointcloud/points")
