@@ -587,15 +587,21 @@ function sampleFrames() {
 // A frozen video keeps its last frame: within 2 s of the last new frame it says so over the picture.
 const VIDEO_LOST_MS = 1000;
 
+let lastTick = null;
+
 function renderVideoStats() {
   sampleFrames();
   const now = performance.now();
+  // How late this tick is (it should come every 250 ms): a page whose main thread is starved (software
+  // WebGL on a loaded machine) runs its timers late, and the overlay can come no sooner than a tick.
+  const tickGap = lastTick === null ? 0 : now - lastTick;
+  lastTick = now;
   for (const role of ROLES) {
     const s = state.video[role];
     const v = $(`video-${role}`);
     if (s.frames !== s.lastFrames) { s.lastFrames = s.frames; s.lastAdvance = now; s.lostAt = null; }
     s.lost = s.frames > 0 && now - s.lastAdvance > VIDEO_LOST_MS;
-    if (s.lost && !s.lostAt) s.lostAt = now; // read by the browser test: the overlay's delay after the last frame
+    if (s.lost && !s.lostAt) { s.lostAt = now; s.lostTickGap = tickGap; } // read by the browser test
     const overlay = $(`${role}-lost`);
     overlay.hidden = !s.lost;
     if (s.lost) {

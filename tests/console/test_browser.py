@@ -653,47 +653,51 @@ def _overlap(a, b) -> bool:
 @pytest.mark.skipif(
     PAGE_MISSING is not None and not REQUIRED, reason=f"{PAGE_MISSING} (PIPG_REQUIRE_BROWSER=1 fails instead)"
 )
-@pytest.mark.parametrize(("width", "height"), [(1600, 1000), (1280, 720), (1100, 720)])
-def test_every_part_of_the_page_is_reachable_on_a_real_screen(tmp_path, rng, browser, width, height):
-    """At a laptop's 1280 x 720, and below 1200 px where the columns stack: nothing lies over anything else,
-    the scene keeps most of the width, every target and the History can be reached, and a video enlarges."""
-
+def test_every_part_of_the_page_is_reachable_on_a_real_screen(tmp_path, rng, browser):
+    """At 1600 x 1000, at a laptop's 1280 x 720, and below 1200 px where the columns stack: nothing lies over
+    anything else, the scene keeps most of the width, every target and the History can be reached, and a
+    video enlarges."""
     reg = start_registered(tmp_path, rng)
-    srv, s, url, expert = reg.srv, reg.session, reg.url, reg.expert
+    srv, url, expert = reg.srv, reg.url, reg.expert
     try:
         planes = [t["plane"] for t in httpx.get(f"{url}/targets", headers=expert).json()["targets"]]
-        page = browser.new_page()
-        page.set_viewport_size({"width": width, "height": height})
-        page.goto(f"{srv.url}/?session={s['id']}&token={s['expert_token']}")
-        page.wait_for_selector(f"#targets tr[data-plane={planes[-1]}]", timeout=15_000)
-        boxes = page.evaluate(BOXES)
-        names = list(boxes)
-        for i, a in enumerate(names):
-            for b in names[i + 1 :]:
-                assert not _overlap(boxes[a], boxes[b]), f"{a} lies over {b} at {width}x{height}: {boxes}"
-        scene_width = boxes["scene"][2] - boxes["scene"][0]
-        assert scene_width >= (0.5 if width >= 1200 else 0.9) * width, f"the scene is {scene_width:.0f} px wide"
-        # Every target can be brought into view and selected; so can the History.
-        for plane in planes:
-            page.click(f"#targets tr[data-plane={plane}]")
-            row = page.evaluate(
-                f"(() => {{ const b = document.querySelector('#targets tr[data-plane={plane}]')"
-                ".getBoundingClientRect(); return [b.top, b.bottom]; })()"
-            )
-            assert 0 <= row[0] and row[1] <= height + 0.5, f"{plane}'s row is out of view: {row}"
-        assert page.evaluate("window.pipg.selected") == planes[-1]
-        page.click("#tab-history")
-        page.wait_for_selector("#audit li[data-action=registration_stored]", timeout=15_000)
-        page.click("#tab-targets")
-        # A video enlarges over the page, and Esc puts it back.
-        video_height = "document.getElementById('video-ultrasound').getBoundingClientRect().height"
-        before = page.evaluate(video_height)
-        page.click("button.enlarge[data-video=ultrasound]")
-        big = page.evaluate(video_height)
-        assert big >= 0.75 * height and big > before, f"the enlarged video is {big:.0f} px high"
-        page.keyboard.press("Escape")
-        assert page.evaluate(video_height) == pytest.approx(before, abs=1), "Esc puts it back"
-        page.screenshot(path=str(tmp_path / f"page-{width}x{height}.png"))
-        page.close()
+        for width, height in ((1600, 1000), (1280, 720), (1100, 720)):
+            _check_the_page_at(browser, reg.page_url, planes, width, height, tmp_path)
     finally:
         srv.stop()
+
+
+def _check_the_page_at(browser, page_url: str, planes: list[str], width: int, height: int, tmp_path: Path) -> None:
+    page = browser.new_page()
+    page.set_viewport_size({"width": width, "height": height})
+    page.goto(page_url)
+    page.wait_for_selector(f"#targets tr[data-plane={planes[-1]}]", timeout=15_000)
+    boxes = page.evaluate(BOXES)
+    names = list(boxes)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            assert not _overlap(boxes[a], boxes[b]), f"{a} lies over {b} at {width}x{height}: {boxes}"
+    scene_width = boxes["scene"][2] - boxes["scene"][0]
+    assert scene_width >= (0.5 if width >= 1200 else 0.9) * width, f"the scene is {scene_width:.0f} px wide"
+    # Every target can be brought into view and selected; so can the History.
+    for plane in planes:
+        page.click(f"#targets tr[data-plane={plane}]")
+        row = page.evaluate(
+            f"(() => {{ const b = document.querySelector('#targets tr[data-plane={plane}]')"
+            ".getBoundingClientRect(); return [b.top, b.bottom]; })()"
+        )
+        assert 0 <= row[0] and row[1] <= height + 0.5, f"{plane}'s row is out of view: {row}"
+    assert page.evaluate("window.pipg.selected") == planes[-1]
+    page.click("#tab-history")
+    page.wait_for_selector("#audit li[data-action=registration_stored]", timeout=15_000)
+    page.click("#tab-targets")
+    # A video enlarges over the page, and Esc puts it back.
+    video_height = "document.getElementById('video-ultrasound').getBoundingClientRect().height"
+    before = page.evaluate(video_height)
+    page.click("button.enlarge[data-video=ultrasound]")
+    big = page.evaluate(video_height)
+    assert big >= 0.75 * height and big > before, f"the enlarged video is {big:.0f} px high"
+    page.keyboard.press("Escape")
+    assert page.evaluate(video_height) == pytest.approx(before, abs=1), "Esc puts it back"
+    page.screenshot(path=str(tmp_path / f"page-{width}x{height}.png"))
+    page.close()

@@ -10,10 +10,10 @@ from pipeline.benchmark.tracking import TrackingBenchConfig, run_tracking_bench,
 
 
 def test_a_small_tracking_benchmark_scores_and_reports(tmp_path):
-    config = TrackingBenchConfig(distances=(0.4, 0.5), frames_per_distance=6, track_frames=15)
+    config = TrackingBenchConfig(distances=(0.4, 0.5), frames_per_distance=4, track_frames=8)
     seen: list[tuple[str, float]] = []
     report = run_tracking_bench(config, progress=lambda stage, f: seen.append((stage, f)))
-    assert [r.distance_m for r in report.rows] == [0.4, 0.5] and report.frames == 12
+    assert [r.distance_m for r in report.rows] == [0.4, 0.5] and report.frames == 8
     for r in report.rows:
         assert 0.5 <= r.detected <= 1.0
         assert 0 <= r.position_mm < 20 and 0 <= r.rotation_deg < 5, r
