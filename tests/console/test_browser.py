@@ -532,6 +532,7 @@ def test_the_page_and_its_scene_follow_each_others_selection_and_the_page_approv
     from console.server import ConsoleServer
     from tests.backend.support import poll_until
     from tests.console.browser_flow import open_decision, scene_frame
+    from tests.console.viewers import ViserTab
 
     result = demo.console.client.download_result(demo.console.registration_id, tmp_path / "result")
     reg = start_registered(tmp_path, rng, result)
@@ -553,14 +554,17 @@ def test_the_page_and_its_scene_follow_each_others_selection_and_the_page_approv
             return page, viewer
 
         page, viewer = open_page()
-        other_page, other = open_page()
+        # A second expert's tab (its viewer over a real websocket: a second Chromium page costs half a minute
+        # of software WebGL here; tests/console/test_demo.py checks two viewers in depth).
+        other_tab = ViserTab(console)
+        other = other_tab.viewer
         assert viewer is not other
         # The page selects: that tab's scene selects and frames it; the other tab's does not.
         page.click("#targets tr[data-plane=psax]")
         poll_until(lambda: viewer.scene.selected == "psax", 15, "the scene to follow the page")
         framed = viewer.scene.target_camera_pose("psax")
         poll_until(lambda: np.allclose(viewer.client.camera.look_at, framed.look_at, atol=1e-3), 15, "the framing")
-        assert other.scene.selected is None and other_page.evaluate("window.pipg.selected") is None
+        assert other.scene.selected is None
         # The scene selects (a click on a probe calls this): the page follows.
         viewer.gui.select("a4c")
         page.wait_for_selector("#targets tr.selected[data-plane=a4c]", timeout=15_000)
@@ -593,7 +597,7 @@ def test_the_page_and_its_scene_follow_each_others_selection_and_the_page_approv
         page.wait_for_function("document.getElementById('approve').disabled === true", timeout=15_000)
         page.screenshot(path=str(REPO / "artifacts" / "console-linked-selection.png"))
         page.close()
-        other_page.close()
+        other_tab.close()
     finally:
         if console is not None:
             console.stop()
