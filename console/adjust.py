@@ -28,7 +28,7 @@ import numpy as np
 from pipeline.anatomy import body_surface
 from pipeline.body import PosedBody
 from pipeline.errors import PipgError
-from pipeline.geometry import NotRigidError, check_rigid, invert_transform, make_transform, normalize
+from pipeline.geometry import NotRigidError, check_rigid, invert_transform, make_transform, normalize, rotation_angle
 from pipeline.guidance.placement import FOOTPRINT_RADIUS
 from pipeline.spec import MAX_ADJUSTMENT_M
 
@@ -85,7 +85,7 @@ def displacement(proposal: np.ndarray, adjusted: np.ndarray, limit_m: float = MA
     """Distance and rotation angle between two (4,4) probe poses, against the backend's ``limit_m`` (m)."""
     a, b = np.asarray(proposal, float), np.asarray(adjusted, float)
     R = a[:3, :3].T @ b[:3, :3]
-    angle = float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+    angle = rotation_angle(R)
     return Displacement(float(np.linalg.norm(b[:3, 3] - a[:3, 3])), angle, limit_m)
 
 

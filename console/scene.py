@@ -39,6 +39,9 @@ from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 import cv2
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from console import palette
 from console.state import TargetState
@@ -183,23 +186,17 @@ def dimmed(color: palette.RGB, amount: float = DIM) -> palette.RGB:
 
 def windows(poses: Mapping[str, np.ndarray], radius: float = WINDOW_RADIUS) -> list[list[str]]:
     """The targets grouped by window: planes whose probes touch the skin within ``radius`` (single
-    linkage), each group in the order of ``poses``."""
+    linkage: the connected groups of SciPy's neighbour pairs), groups and members in the order of ``poses``."""
     planes = list(poses)
+    if not planes:
+        return []
     pos = np.array([np.asarray(poses[p])[:3, 3] for p in planes]).reshape(-1, 3)
-    group = list(range(len(planes)))
-
-    def root(i: int) -> int:
-        while group[i] != i:
-            i = group[i]
-        return i
-
-    for i in range(len(planes)):
-        for j in range(i + 1, len(planes)):
-            if np.linalg.norm(pos[i] - pos[j]) <= radius:
-                group[root(j)] = root(i)
+    pairs = np.array(sorted(cKDTree(pos).query_pairs(radius)), dtype=np.int64).reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(planes), len(planes)))
+    _, group = connected_components(graph, directed=False)
     out: dict[int, list[str]] = {}
     for i, p in enumerate(planes):
-        out.setdefault(root(i), []).append(p)
+        out.setdefault(int(group[i]), []).append(p)
     return list(out.values())
 
 
@@ -685,7 +682,7 @@ class SessionScene:
             for plane in [p for p in self.targets if p not in wanted]:
                 self._remove_under(f"/targets/{plane}", keep_root=False)
                 del self.targets[plane]
-            changed = set()
+            changed = set(p for p in self._anchors if p not in wanted)
             for plane, t in wanted.items():
                 old = self.targets.get(plane)
                 if (
@@ -700,11 +697,13 @@ class SessionScene:
             anchors = label_anchors({p: t.pose for p, t in self.targets.items()}, self._across())
             for plane in self.targets:
                 if plane in changed or not np.allclose(anchors[plane], self._anchors.get(plane, np.full(3, np.inf))):
+                    changed.add(plane)
                     self._anchors[plane] = anchors[plane]
                     self._draw_target(self.targets[plane])
             for plane in [p for p in self._anchors if p not in self.targets]:
                 del self._anchors[plane]
-            self._relayout()
+            if changed:  # a poll that changed nothing lays nothing out again
+                self._relayout()
 
     def _across(self) -> np.ndarray | None:
         """The patient's left (from the fitted thorax), along which a window's labels are spread."""

@@ -48,6 +48,12 @@ def rotation_error(R: np.ndarray) -> float:
     return float(max(np.abs(R.T @ R - np.eye(3)).max(), abs(np.linalg.det(R) - 1.0)))
 
 
+def rotation_angle(R: np.ndarray) -> float:
+    """The angle (rad, in [0, π]) of a (3,3) rotation: how far it turns anything, e.g. ``R_a.T @ R_b``."""
+    R = np.asarray(R, dtype=np.float64)
+    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
 def _finite_matrix(value: Any, name: str, size: int) -> np.ndarray:
     """``value`` as a finite float64 (size,size) array, or :class:`NotRigidError` naming ``name``."""
     not_numeric = f"{name} is not numeric: it must be a {size}x{size} matrix of numbers"

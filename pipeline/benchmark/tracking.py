@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.geometry import make_transform
+from pipeline.geometry import make_transform, rotation_angle
 from pipeline.tracking import DEFAULT_RIG, MarkerRig, PoseFilter, RigDetector, render_probe
 
 #: The issue's targets at 0.5 m, and the frame rate.
@@ -114,8 +114,7 @@ def random_pose(distance: float, config: TrackingBenchConfig, rng: np.random.Gen
 
 def pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
     """(position error in mm at the probe's face, rotation error in degrees)."""
-    dR = T_est[:3, :3].T @ T_true[:3, :3]
-    angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0)))
+    angle = np.degrees(rotation_angle(T_est[:3, :3].T @ T_true[:3, :3]))
     return float(1000 * np.linalg.norm(T_est[:3, 3] - T_true[:3, 3])), float(angle)
 
 

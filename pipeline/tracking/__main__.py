@@ -34,7 +34,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is not None:
         if args.dpi < 72:
             ap.error("--dpi must be at least 72")
-        args.out.mkdir(parents=True, exist_ok=True)
+        try:
+            args.out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            ap.error(f"--out {args.out}: cannot make that folder ({e.strerror})")
         px = int(round(DEFAULT_RIG.face_size / 0.0254 * args.dpi))
         for f in DEFAULT_RIG.faces:
             path = args.out / f"face-{f.marker_id}.png"

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.geometry import invert_transform, make_transform
+from pipeline.geometry import invert_transform, make_transform, rotation_angle
 from pipeline.tracking.rig import DEFAULT_RIG, MarkerRig, TrackingError
 
 
@@ -47,10 +47,6 @@ def _square(size: float) -> np.ndarray:
 
 def _transform(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
     return make_transform(cv2.Rodrigues(np.asarray(rvec, float))[0], np.asarray(tvec, float).reshape(3))
-
-
-def _rotation_angle(R: np.ndarray) -> float:
-    return float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
 
 
 def detector_parameters() -> cv2.aruco.DetectorParameters:
@@ -130,7 +126,7 @@ class RigDetector:
         pts = np.vstack([c for _, c in found])
         candidates = self._candidates(*found[0], K, dist)
         if len(found) == 1 and prior is not None:
-            candidates = [min(candidates, key=lambda T: _rotation_angle(T[:3, :3].T @ prior[:3, :3]))]
+            candidates = [min(candidates, key=lambda T: rotation_angle(T[:3, :3].T @ prior[:3, :3]))]
         best: tuple[float, np.ndarray] | None = None
         for T in candidates:
             if len(found) > 1:

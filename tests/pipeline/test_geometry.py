@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import PipgError
-from pipeline.geometry import RIGID_TOL, NotRigidError, check_rigid, check_rotation, make_transform
+from pipeline.geometry import RIGID_TOL, NotRigidError, check_rigid, check_rotation, make_transform, rotation_angle
 
 RNG = np.random.default_rng(17)
 #: Random proper rotations composed with random translations (metres): all rigid.
@@ -93,3 +93,10 @@ def test_the_error_is_a_value_error_and_a_pipg_error():
         check_rigid(np.eye(3), "T")
     with pytest.raises(PipgError):
         check_rigid(np.eye(3), "T")
+
+
+def test_a_rotations_angle_is_how_far_it_turns():
+    for theta in (0.0, 0.3, 2.0, np.pi):
+        R = Rotation.from_rotvec(theta * np.array([1.0, 2.0, -0.5]) / np.linalg.norm([1.0, 2.0, -0.5])).as_matrix()
+        assert rotation_angle(R) == pytest.approx(theta, abs=1e-6)
+        assert rotation_angle(R.T @ R) == pytest.approx(0.0, abs=1e-6)
